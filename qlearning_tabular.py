@@ -1,0 +1,325 @@
+"""Tabular Q-learning with an epsilon-greedy behaviour policy.
+
+Q(s, a) <- Q(s, a) + alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)), with the target r alone
+past a terminal state. Epsilon decays exponentially per episode from `start_e` to `end_e`.
+Works on any Gymnasium env with discrete observations and actions (WindyGrid-v0 by default,
+FrozenLake-v1, CliffWalking-v1, Taxi-v4); where the env exposes its transition model `P`,
+the greedy policy's exact expected return is computed beside the optimum.
+"""
+
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import tyro
+from matplotlib.figure import Figure
+from torch.utils.tensorboard import SummaryWriter
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    env_id: str = "WindyGrid-v0"
+    """the id of the environment (discrete observations and actions)"""
+    total_episodes: int = 3000
+    """number of training episodes"""
+    learning_rate: float = 0.1
+    """the step size alpha of the Q update"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    start_e: float = 1.0
+    """the starting epsilon for exploration"""
+    end_e: float = 0.05
+    """the epsilon that exploration decays towards"""
+    exploration_decay: float = 3.0
+    """epsilon = end_e + (start_e - end_e) * exp(-exploration_decay * episode / total_episodes)"""
+    max_episode_steps: int | None = None
+    """episode cap (default: the env's registered limit; 1000 where it has none)"""
+    eval_episodes: int = 200
+    """number of greedy evaluation episodes after training"""
+    save_model: bool = False
+    """whether to save the Q table (q_table.npy) into the run folder"""
+    load_model: str | None = None
+    """path of a saved q_table.npy to evaluate, instead of training"""
+    runs_dir: str = "runs"
+    """the folder that holds the run folders"""
+
+
+def check_args(args: Args) -> None:
+    problems = [
+        message
+        for bad, message in [
+            (args.total_episodes < 1, "--total-episodes must be at least 1"),
+            (not 0 < args.learning_rate <= 1, "--learning-rate must be in (0, 1]"),
+            (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
+            (not 0 <= args.end_e <= args.start_e <= 1, "need 0 <= --end-e <= --start-e <= 1"),
+            (args.exploration_decay < 0, "--exploration-decay must be >= 0"),
+            (args.eval_episodes < 0, "--eval-episodes must be >= 0"),
+            (
+                args.max_episode_steps is not None and args.max_episode_steps < 1,
+                "--max-episode-steps must be at least 1",
+            ),
+            (
+                args.load_model is not None and not os.path.isfile(str(args.load_model)),
+                f"--load-model: no such file {args.load_model}",
+            ),
+        ]
+        if bad
+    ]
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
+    spec = gym.spec(env_id) if env_id in gym.registry else None
+    if max_episode_steps is None and spec is not None and spec.max_episode_steps is None:
+        max_episode_steps = 1000  # a greedy policy may circle forever without a cap
+    env = envs.make(env_id, max_episode_steps=max_episode_steps)
+    if not (
+        isinstance(env.observation_space, gym.spaces.Discrete)
+        and isinstance(env.action_space, gym.spaces.Discrete)
+    ):
+        raise SystemExit(
+            f"error: tabular Q-learning needs Discrete observations and actions; {env_id} has "
+            f"{env.observation_space} observations and {env.action_space} actions"
+        )
+    return env
+
+
+def epsilon_at(episode: int, args: Args) -> float:
+    fraction = episode / args.total_episodes
+    return args.end_e + (args.start_e - args.end_e) * math.exp(-args.exploration_decay * fraction)
+
+
+def q_learning_update(q_table, obs, action, reward, next_obs, terminated, learning_rate, gamma):
+    """Apply one Q-learning update to `q_table` (a list of rows) and return the TD error."""
+    # Past a terminal state nothing follows, so the target is r alone. A truncated step was
+    # cut off by the time limit, not by the MDP, so it still bootstraps.
+    target = reward if terminated else reward + gamma * max(q_table[next_obs])
+    td_error = target - q_table[obs][action]
+    q_table[obs][action] += learning_rate * td_error
+    return td_error
+
+
+def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
+    """Expected undiscounted return from the start distribution within `horizon` steps.
+
+    `policy[s, a]` holds action probabilities; None gives the optimum. Computed by backward
+    induction on the env's transition model `P`, so it carries no sampling noise.
+    """
+    model = env.unwrapped.P
+    num_states, num_actions = len(model), len(model[0])
+    expected_reward = np.zeros((num_states, num_actions))
+    continuation = np.zeros((num_states, num_actions, num_states))  # P(s' | s, a), s' not terminal
+    for s, actions in model.items():
+        for a, outcomes in actions.items():
+            for prob, next_state, reward, terminated in outcomes:
+                expected_reward[s, a] += prob * reward
+                if not terminated:
+                    continuation[s, a, next_state] += prob
+    values = np.zeros(num_states)
+    for _ in range(horizon):
+        q_values = expected_reward + continuation @ values
+        values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(axis=1)
+    return float(env.unwrapped.initial_state_distrib @ values)
+
+
+def evaluate(env: gym.Env, q_table: np.ndarray, episodes: int, seed: int):
+    """Run the greedy policy; return episodic returns, lengths and successes (None if unknown)."""
+    returns, lengths, successes = [], [], []
+    for episode in range(episodes):
+        obs, info = env.reset(seed=seed if episode == 0 else None)
+        episode_return, length, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(int(q_table[obs].argmax()))
+            episode_return, length, done = (
+                episode_return + reward,
+                length + 1,
+                terminated or truncated,
+            )
+        returns.append(episode_return)
+        lengths.append(length)
+        successes.append(info.get("is_success"))
+    has_success = episodes > 0 and all(s is not None for s in successes)
+    return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
+
+
+def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray) -> Figure:
+    """V(s) = max_a Q(s, a) as a heatmap, with the greedy action drawn in every open cell."""
+    terminal = grid.terminal.reshape(grid.size, grid.size)
+    values = np.ma.masked_array(q_table.max(axis=1).reshape(terminal.shape), mask=terminal)
+    fig = Figure(figsize=(6, 5.2))
+    ax = fig.subplots()
+    image = ax.imshow(values, cmap="viridis")  # terminal cells stay blank: they have no value
+    fig.colorbar(image, ax=ax, label="V(s) = max_a Q(s, a)")
+    for s, action in enumerate(q_table.argmax(axis=1)):
+        mark = "G" if s == grid.goal_state else "#" if s in grid.lava_states else "↑↓←→"[action]
+        colour = "white" if not grid.terminal[s] else "black"
+        ax.text(s % grid.size, s // grid.size, mark, ha="center", va="center", color=colour)
+    ax.set_title("Greedy policy and state values")
+    ax.set_xticks(range(grid.size))
+    ax.set_yticks(range(grid.size))
+    return fig
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    env = make_env(args.env_id, args.max_episode_steps)
+    eval_env = make_env(args.env_id, args.max_episode_steps)
+    num_states, num_actions = env.observation_space.n, env.action_space.n
+    if args.load_model is not None:
+        try:
+            saved_table = np.load(args.load_model)
+        except (OSError, ValueError) as error:
+            raise SystemExit(f"error: cannot read {args.load_model}: {error}") from None
+        if saved_table.shape != (num_states, num_actions):
+            raise SystemExit(
+                f"error: {args.load_model} holds a {saved_table.shape} table; {args.env_id} "
+                f"needs ({num_states}, {num_actions})"
+            )
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    env.reset(seed=args.seed)
+    env.action_space.seed(args.seed)
+
+    unix_time = int(time.time())
+    while True:  # never reuse another run's folder
+        run_dir = os.path.join(
+            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}"
+        )
+        try:
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            unix_time += 1
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+
+    # Python lists, not NumPy: the loop touches one entry at a time, and list indexing is
+    # several times faster than NumPy scalar indexing.
+    q_table = [[0.0] * num_actions for _ in range(num_states)]
+    abs_td_errors = []
+    global_step, train_seconds = 0, 0.0
+    if args.load_model is None:
+        # TensorBoard's pure-Python writer costs about 25 us a scalar, as much as ten env
+        # steps, so episode scalars are buffered and written at each progress report,
+        # outside the timed loop.
+        pending_logs, report_every = [], max(1, args.total_episodes // 10)
+        started = time.perf_counter()
+        for episode in range(args.total_episodes):
+            epsilon = epsilon_at(episode, args)
+            obs, _ = env.reset()
+            episode_return, episode_start, done = 0.0, len(abs_td_errors), False
+            while not done:
+                if random.random() < epsilon:
+                    action = random.randrange(num_actions)
+                else:
+                    q_values = q_table[obs]
+                    action = q_values.index(max(q_values))
+                next_obs, reward, terminated, truncated, _ = env.step(action)
+                td_error = q_learning_update(
+                    q_table,
+                    obs,
+                    action,
+                    reward,
+                    next_obs,
+                    terminated,
+                    args.learning_rate,
+                    args.gamma,
+                )
+                abs_td_errors.append(abs(td_error))
+                episode_return += reward
+                obs, done = next_obs, terminated or truncated
+            length = len(abs_td_errors) - episode_start
+            global_step += length
+            mean_abs_td = sum(abs_td_errors[episode_start:]) / length
+            pending_logs.append((global_step, episode_return, length, epsilon, mean_abs_td))
+
+            if (episode + 1) % report_every == 0 or episode + 1 == args.total_episodes:
+                train_seconds += time.perf_counter() - started
+                for step, episode_return, length, epsilon, mean_abs_td in pending_logs:
+                    writer.add_scalar("charts/episodic_return", episode_return, step)
+                    writer.add_scalar("charts/episodic_length", length, step)
+                    writer.add_scalar("charts/epsilon", epsilon, step)
+                    writer.add_scalar("losses/td_error", mean_abs_td, step)
+                writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
+                recent = [log[1] for log in pending_logs[-100:]]
+                print(
+                    f"episode={episode + 1}/{args.total_episodes} global_step={global_step} "
+                    f"mean_return={np.mean(recent):.2f} epsilon={epsilon:.3f} "
+                    f"SPS={int(global_step / train_seconds)}"
+                )
+                pending_logs.clear()
+                started = time.perf_counter()
+        window = min(2000, len(abs_td_errors))
+        print(
+            f"mean |TD error|: first {window} updates {np.mean(abs_td_errors[:window]):.3f}, "
+            f"last {window} updates {np.mean(abs_td_errors[-window:]):.3f}"
+        )
+        q_table = np.array(q_table)
+    else:
+        q_table = saved_table
+    returns, lengths, successes = evaluate(
+        eval_env, q_table, args.eval_episodes, args.seed + 10_000
+    )
+    for episode, episode_return in enumerate(returns):
+        writer.add_scalar("eval/episodic_return", episode_return, episode)
+    summary = {"eval_mean_return": float(np.mean(returns)) if len(returns) else float("nan")}
+    if successes is not None:
+        summary["eval_success_rate"] = float(np.mean(successes))
+        writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
+    if hasattr(env.unwrapped, "P"):
+        horizon = env.spec.max_episode_steps
+        greedy = np.eye(num_actions)[q_table.argmax(axis=1)]
+        summary["eval_expected_return"] = exact_expected_return(env, horizon, greedy)
+        optimum = exact_expected_return(env, horizon)
+        writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
+        writer.add_scalar("eval/optimal_return", optimum, global_step)
+        print(
+            f"exact expected return over {horizon} steps: greedy policy "
+            f"{summary['eval_expected_return']:.3f}, optimum {optimum:.3f}"
+        )
+    if len(returns):
+        print(
+            f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
+            f"(std {np.std(returns):.3f}), mean length {np.mean(lengths):.1f}"
+        )
+
+    if isinstance(env.unwrapped, envs.WindyGrid):
+        grid = env.unwrapped
+        arrows = {s: envs.ARROWS[a] for s, a in enumerate(q_table.argmax(axis=1))}
+        for s in [grid.goal_state, *grid.lava_states]:
+            del arrows[s]
+        print("greedy policy:\n" + envs.grid_text(grid, arrows))
+        figure = value_heatmap(grid, q_table)
+        figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
+        writer.add_figure("eval/value_heatmap", figure, global_step)
+    if args.save_model:
+        np.save(os.path.join(run_dir, "q_table.npy"), q_table)
+        print(f"model saved to {os.path.join(run_dir, 'q_table.npy')}")
+
+    env.close()
+    eval_env.close()
+    writer.close()
+    summary.update(train_seconds=train_seconds, env_steps=global_step)
+    print(
+        "summary "
+        + " ".join(
+            f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
+        )
+        + f" run_dir={run_dir}"
+    )

@@ -1,0 +1,56 @@
+"""Helpers for tests that run a script the way a user does: in a subprocess."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_script(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """Run `python script args...` from the repository root; parse its `summary` line."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, str(ROOT / script), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    if check:
+        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+        result.summary = parse_summary(result.stdout)
+    return result
+
+
+def parse_summary(stdout: str) -> dict:
+    """The last printed line, `summary key=value ...`, as a dict of floats (run_dir a str)."""
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith("summary "), f"last line is not a summary: {last!r}"
+    pairs = dict(item.split("=", 1) for item in last.split()[1:])
+    assert list(pairs)[-1] == "run_dir", "run_dir must come last"
+    return {k: v if k == "run_dir" else float(v) for k, v in pairs.items()}
+
+
+def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of a run (size_guidance 0: no reservoir sampling), as (step, value)."""
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {
+        tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
+        for tag in accumulator.Tags()["scalars"]
+    }
+
+
+def assert_user_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    """A user mistake: non-zero exit, one line on stderr naming the problem, no traceback."""
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+    assert "Traceback" not in result.stderr, result.stderr
+    assert len(lines) == 1 and lines[0].startswith("error:"), result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]

@@ -1,0 +1,171 @@
+"""Tabular Q-learning: the update, the schedule, exact evaluation, and the script end to end."""
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scripttools import assert_user_error, read_scalars, run_script
+
+import envs  # noqa: F401  (registers WindyGrid-v0)
+from qlearning_tabular import Args, epsilon_at, exact_expected_return, q_learning_update
+
+
+def test_update_on_a_hand_made_transition():
+    q_table = [[0.0, 0.0], [1.0, 3.0]]
+    td_error = q_learning_update(q_table, 0, 1, -1.0, 1, False, 0.5, 0.9)
+    assert td_error == pytest.approx(-1.0 + 0.9 * 3.0)  # bootstraps on max_a' Q(s', a')
+    assert q_table[0] == pytest.approx([0.0, 0.5 * 1.7])
+    assert q_table[1] == [1.0, 3.0]
+
+
+def test_no_bootstrap_past_a_terminal_state():
+    q_table = [[2.0, 0.0], [10.0, 10.0]]
+    td_error = q_learning_update(q_table, 0, 0, 100.0, 1, True, 0.1, 0.99)
+    assert td_error == pytest.approx(98.0)  # target is r alone
+    assert q_table[0][0] == pytest.approx(2.0 + 9.8)
+
+
+def test_epsilon_decays_exponentially_from_start_to_end():
+    args = Args(total_episodes=3000)
+    assert epsilon_at(0, args) == 1.0
+    assert epsilon_at(1000, args) == pytest.approx(0.05 + 0.95 * np.exp(-1))
+    assert epsilon_at(3000, args) == pytest.approx(0.05 + 0.95 * np.exp(-3))
+
+
+def test_exact_expected_return_on_windygrid_and_frozenlake():
+    grid = gym.make("WindyGrid-v0")
+    assert exact_expected_return(grid, 200) == pytest.approx(80.2079, abs=1e-4)
+    uniform = np.full((100, 4), 0.25)
+    assert exact_expected_return(grid, 200, uniform) == pytest.approx(-94.5849, abs=1e-4)
+    lake = gym.make("FrozenLake-v1")
+    assert exact_expected_return(lake, 100) == pytest.approx(0.744, abs=0.001)
+
+
+def test_exact_expected_return_matches_monte_carlo():
+    env = gym.make("WindyGrid-v0")
+    rng = np.random.default_rng(0)
+    policy_actions = rng.integers(4, size=100)
+    policy_actions[:50] = 1  # down through the first rows, so episodes do end
+    exact = exact_expected_return(env, 200, np.eye(4)[policy_actions])
+    returns = []
+    env.reset(seed=0)
+    for _ in range(3000):
+        obs, _ = env.reset()
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy_actions[obs])
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    assert abs(np.mean(returns) - exact) < 4 * np.std(returns) / np.sqrt(len(returns))
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    args = ["--total-episodes", "400", "--eval-episodes", "20", "--seed", "3"]
+    first = run_script("qlearning_tabular.py", *args, "--runs-dir", str(runs), "--save-model")
+    second = run_script("qlearning_tabular.py", *args, "--runs-dir", str(runs))
+    return first, second
+
+
+def test_script_writes_logs_summary_heatmap_and_model(small_run):
+    result, _ = small_run
+    summary = result.summary
+    assert list(summary) == [
+        "eval_mean_return",
+        "eval_success_rate",
+        "eval_expected_return",
+        "train_seconds",
+        "env_steps",
+        "run_dir",
+    ]
+    run_dir = summary["run_dir"]
+    assert os.path.basename(run_dir).startswith("WindyGrid-v0__qlearning_tabular__3__")
+    assert "greedy policy:" in result.stdout and "# # # #" in result.stdout
+    scalars = read_scalars(run_dir)
+    returns = scalars["charts/episodic_return"]
+    assert len(returns) == 400 and len(scalars["charts/episodic_length"]) == 400
+    steps = [step for step, _ in returns]
+    assert steps == sorted(steps) and steps[-1] == summary["env_steps"]
+    assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
+    epsilons = [v for _, v in scalars["charts/epsilon"]]
+    assert epsilons[0] == 1.0 and all(a > b for a, b in zip(epsilons, epsilons[1:], strict=False))
+    assert len(scalars["losses/td_error"]) == 400 and scalars["charts/SPS"]
+    evals = [v for _, v in scalars["eval/episodic_return"]]
+    assert len(evals) == 20 and np.mean(evals) == pytest.approx(summary["eval_mean_return"], 1e-4)
+    assert scalars["eval/success_rate"][0][1] == pytest.approx(summary["eval_success_rate"])
+    assert scalars["eval/expected_return"][0][1] == pytest.approx(summary["eval_expected_return"])
+    assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
+    assert summary["eval_expected_return"] <= 80.2079 + 1e-6
+    assert os.path.getsize(os.path.join(run_dir, "value_heatmap.png")) > 10_000
+    assert np.load(os.path.join(run_dir, "q_table.npy")).shape == (100, 4)
+
+
+def test_same_seed_same_returns_in_a_new_folder(small_run):
+    first, second = small_run
+    assert first.summary["run_dir"] != second.summary["run_dir"]
+    returns = [read_scalars(r.summary["run_dir"])["charts/episodic_return"] for r in small_run]
+    assert returns[0] == returns[1]
+    assert first.summary["eval_mean_return"] == second.summary["eval_mean_return"]
+
+
+def test_different_seeds_differ(small_run, tmp_path):
+    other = run_script(
+        "qlearning_tabular.py", "--total-episodes", "400", "--eval-episodes", "0",
+        "--seed", "4", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    ours = read_scalars(small_run[0].summary["run_dir"])["charts/episodic_return"]
+    assert read_scalars(other.summary["run_dir"])["charts/episodic_return"] != ours
+
+
+def test_saved_table_evaluates_again_without_training(small_run, tmp_path):
+    first, _ = small_run
+    table = os.path.join(first.summary["run_dir"], "q_table.npy")
+    again = run_script(
+        "qlearning_tabular.py", "--load-model", table, "--eval-episodes", "20", "--seed", "3",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert again.summary["env_steps"] == 0
+    for key in ["eval_mean_return", "eval_success_rate", "eval_expected_return"]:
+        assert again.summary[key] == first.summary[key]
+
+
+def test_runs_on_a_toy_text_env(tmp_path):
+    result = run_script(
+        "qlearning_tabular.py", "--env-id", "CliffWalking-v1", "--total-episodes", "300",
+        "--eval-episodes", "5", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    summary = result.summary
+    assert "eval_success_rate" not in summary  # CliffWalking reports no success
+    assert summary["eval_expected_return"] <= -13  # nothing beats the optimum
+    assert "optimum -13.000" in result.stdout
+    assert "greedy policy:" not in result.stdout
+
+
+@pytest.mark.parametrize(
+    "flags, fragments",
+    [
+        (["--env-id", "CartPole-v1"], ["Discrete observations and actions", "CartPole-v1"]),
+        (["--env-id", "NoSuchEnv-v0"], ["cannot make environment", "NoSuchEnv-v0"]),
+        (["--total-episodes", "0"], ["--total-episodes"]),
+        (["--learning-rate", "1.5", "--gamma", "2"], ["--learning-rate", "--gamma"]),
+        (["--end-e", "0.5", "--start-e", "0.1"], ["--end-e"]),
+        (["--load-model", "missing/q_table.npy"], ["no such file", "missing/q_table.npy"]),
+    ],
+)
+def test_bad_input_is_one_clear_line(flags, fragments, tmp_path):
+    result = run_script("qlearning_tabular.py", *flags, "--runs-dir", str(tmp_path), check=False)
+    assert_user_error(result, *fragments)
+    assert not os.listdir(tmp_path)  # nothing written for a rejected run
+
+
+def test_a_table_of_the_wrong_shape_is_rejected(tmp_path):
+    table = tmp_path / "q_table.npy"
+    np.save(table, np.zeros((16, 4)))
+    result = run_script(
+        "qlearning_tabular.py", "--load-model", str(table), "--runs-dir", str(tmp_path / "r"),
+        check=False,
+    )  # fmt: skip
+    assert_user_error(result, "(16, 4)", "(100, 4)")
+    assert not (tmp_path / "r").exists()
