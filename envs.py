@@ -169,6 +169,7 @@ class WindyGridVectorEnv(VectorEnv):
         self.state = np.full(num_envs, self.grid.start_state)
         self.elapsed = np.zeros(num_envs, dtype=np.int64)
         self.prev_done = np.zeros(num_envs, dtype=bool)
+        self._every_env = np.ones(num_envs, dtype=bool)  # every grid reports is_success
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -181,16 +182,17 @@ class WindyGridVectorEnv(VectorEnv):
         outcome = wind_outcome(self.np_random.random(self.num_envs), self.grid)
         self.state = self.grid.next_state[self.state, actions, outcome]
         self.elapsed += 1
-        # Grids whose episode ended on the previous step restart instead of moving.
+        reward = self.grid.reward[self.state]
+        terminated = self.grid.terminal[self.state]
         restarting = self.prev_done
-        self.state[restarting] = self.grid.start_state
-        self.elapsed[restarting] = 0
-        reward = np.where(restarting, 0.0, self.grid.reward[self.state])
-        terminated = self.grid.terminal[self.state] & ~restarting
-        truncated = (self.elapsed >= self.max_episode_steps) & ~restarting
+        if restarting.any():  # grids whose episode ended on the last step restart instead
+            self.state[restarting] = self.grid.start_state
+            self.elapsed[restarting] = 0
+            reward[restarting] = 0.0
+            terminated[restarting] = False
+        truncated = self.elapsed >= self.max_episode_steps
         self.prev_done = terminated | truncated
-        success = self.state == self.grid.goal_state
-        info = {"is_success": success, "_is_success": np.ones(self.num_envs, dtype=bool)}
+        info = {"is_success": self.state == self.grid.goal_state, "_is_success": self._every_env}
         return self.state.copy(), reward, terminated, truncated, info
 
 

@@ -63,7 +63,7 @@ def check_args(args: Args) -> None:
             (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
             (not 0 <= args.end_e <= args.start_e <= 1, "need 0 <= --end-e <= --start-e <= 1"),
             (args.exploration_decay < 0, "--exploration-decay must be >= 0"),
-            (args.eval_episodes < 0, "--eval-episodes must be >= 0"),
+            (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
             (
                 args.max_episode_steps is not None and args.max_episode_steps < 1,
                 "--max-episode-steps must be at least 1",
@@ -149,7 +149,7 @@ def evaluate(env: gym.Env, q_table: np.ndarray, episodes: int, seed: int):
         returns.append(episode_return)
         lengths.append(length)
         successes.append(info.get("is_success"))
-    has_success = episodes > 0 and all(s is not None for s in successes)
+    has_success = all(s is not None for s in successes)
     return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
 
 
@@ -278,7 +278,7 @@ if __name__ == "__main__":
     )
     for episode, episode_return in enumerate(returns):
         writer.add_scalar("eval/episodic_return", episode_return, episode)
-    summary = {"eval_mean_return": float(np.mean(returns)) if len(returns) else float("nan")}
+    summary = {"eval_mean_return": float(np.mean(returns))}
     if successes is not None:
         summary["eval_success_rate"] = float(np.mean(successes))
         writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
@@ -293,11 +293,10 @@ if __name__ == "__main__":
             f"exact expected return over {horizon} steps: greedy policy "
             f"{summary['eval_expected_return']:.3f}, optimum {optimum:.3f}"
         )
-    if len(returns):
-        print(
-            f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
-            f"(std {np.std(returns):.3f}), mean length {np.mean(lengths):.1f}"
-        )
+    print(
+        f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
+        f"(std {np.std(returns):.3f}), mean length {np.mean(lengths):.1f}"
+    )
 
     if isinstance(env.unwrapped, envs.WindyGrid):
         grid = env.unwrapped

@@ -112,7 +112,7 @@ def test_same_seed_same_returns_in_a_new_folder(small_run):
 
 def test_different_seeds_differ(small_run, tmp_path):
     other = run_script(
-        "qlearning_tabular.py", "--total-episodes", "400", "--eval-episodes", "0",
+        "qlearning_tabular.py", "--total-episodes", "400", "--eval-episodes", "1",
         "--seed", "4", "--runs-dir", str(tmp_path),
     )  # fmt: skip
     ours = read_scalars(small_run[0].summary["run_dir"])["charts/episodic_return"]

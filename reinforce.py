@@ -1,0 +1,355 @@
+"""REINFORCE: Monte-Carlo policy gradient (Williams, 1992).
+
+Each update collects `episodes_per_batch` whole episodes with the current policy, weights the
+log-probability of every action taken by the discounted return-to-go from that step, normalised
+over the batch, and takes one gradient step on loss = -mean(log pi(a_t | s_t) * G_t).
+Discrete observations are one-hot encoded, Box observations used as float vectors; actions
+must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
+"""
+
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.distributions.categorical import Categorical
+from torch.utils.tensorboard import SummaryWriter
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, use CUDA when it is available"""
+    env_id: str = "WindyGrid-v0"
+    """the id of the environment (Discrete actions; Discrete or Box observations)"""
+    total_episodes: int = 6000
+    """number of training episodes"""
+    total_timesteps: int | None = None
+    """also stop after the update that reaches this many environment steps"""
+    episodes_per_batch: int = 10
+    """whole episodes collected for each update"""
+    num_envs: int = 10
+    """environments stepped in parallel while collecting a batch"""
+    learning_rate: float = 3e-3
+    """the learning rate of the Adam optimizer"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    hidden_size: int = 128
+    """units in the hidden layer"""
+    max_grad_norm: float = 10.0
+    """the maximum norm for the gradient clipping"""
+    normalize_returns: bool = True
+    """normalise the batch of returns-to-go (without it REINFORCE fails on WindyGrid)"""
+    eval_episodes: int = 200
+    """number of greedy evaluation episodes after training"""
+    eval_interval: int = 0
+    """run a short greedy evaluation every this many updates (0: only after training)"""
+    interval_eval_episodes: int = 10
+    """episodes in each of those short greedy evaluations"""
+    save_model: bool = False
+    """whether to save the network's state_dict (agent.pt) into the run folder"""
+    load_model: str | None = None
+    """path of a saved agent.pt to evaluate, instead of training"""
+    runs_dir: str = "runs"
+    """the folder that holds the run folders"""
+
+
+def check_args(args: Args) -> None:
+    problems = [
+        message
+        for bad, message in [
+            (args.total_episodes < 1, "--total-episodes must be at least 1"),
+            (args.total_timesteps is not None and args.total_timesteps < 1,
+             "--total-timesteps must be at least 1"),
+            (args.episodes_per_batch < 1, "--episodes-per-batch must be at least 1"),
+            (args.num_envs < 1, "--num-envs must be at least 1"),
+            (args.learning_rate <= 0, "--learning-rate must be > 0"),
+            (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
+            (args.hidden_size < 1, "--hidden-size must be at least 1"),
+            (args.max_grad_norm <= 0, "--max-grad-norm must be > 0"),
+            (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
+            (args.eval_interval < 0, "--eval-interval must be >= 0"),
+            (args.interval_eval_episodes < 1, "--interval-eval-episodes must be at least 1"),
+            (args.load_model is not None and not os.path.isfile(str(args.load_model)),
+             f"--load-model: no such file {args.load_model}"),
+        ]
+        if bad
+    ]  # fmt: skip
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    vector_env = envs.make(env_id, num_envs=num_envs)
+    obs_space, action_space = vector_env.single_observation_space, vector_env.single_action_space
+    if not (
+        isinstance(action_space, gym.spaces.Discrete)
+        and isinstance(obs_space, gym.spaces.Discrete | gym.spaces.Box)
+    ):
+        raise SystemExit(
+            f"error: this script needs Discrete actions and Discrete or Box observations; "
+            f"{env_id} has {action_space} actions and {obs_space} observations"
+        )
+    return vector_env
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_space: gym.Space, num_actions: int, hidden_size: int):
+        super().__init__()
+        # A Discrete observation is one-hot encoded; a Box one is flattened to a float vector.
+        self.num_states = obs_space.n if isinstance(obs_space, gym.spaces.Discrete) else None
+        in_features = self.num_states or int(np.prod(obs_space.shape))
+        self.trunk = nn.Sequential(nn.Linear(in_features, hidden_size), nn.ReLU())
+        self.actor = nn.Linear(hidden_size, num_actions)
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.num_states is not None:
+            return F.one_hot(obs.long(), self.num_states).float()
+        return obs.float().flatten(1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.trunk(self.encode(obs)))
+
+    def action_probs(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.trunk(self.encode(obs))).softmax(dim=-1)
+
+
+def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device):
+    """The current policy as a NumPy function: observations -> action probabilities.
+
+    The policy does not change while a batch is collected, so for Discrete observations every
+    state goes through the network once and each step is a table lookup; Box observations
+    take one batched forward pass per step.
+    """
+    if isinstance(obs_space, gym.spaces.Discrete):
+        with torch.inference_mode():
+            table = agent.action_probs(torch.arange(obs_space.n, device=device)).cpu().numpy()
+        return lambda obs: table[obs]
+
+    def probs(obs):
+        with torch.inference_mode():
+            return agent.action_probs(torch.as_tensor(obs, device=device)).cpu().numpy()
+
+    return probs
+
+
+def collect_episodes(vector_env, action_probs, num_episodes: int, rng, greedy: bool = False):
+    """Run exactly `num_episodes` whole episodes from a reset, sampling actions (or greedy).
+
+    Returns per-step arrays of shape (steps, num_envs): obs, actions, rewards, dones (last step
+    of an episode) and valid (a real sample), plus each episode's return, length and success.
+    """
+    num_envs = vector_env.num_envs
+    # Each env runs a share of the episodes fixed before any starts: keeping whichever
+    # episodes finish first instead would over-sample the short ones.
+    remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
+    obs, _ = vector_env.reset()
+    restarting = np.zeros(num_envs, dtype=bool)
+    steps, successes = [], []
+    while remaining.any():
+        probs = action_probs(obs)
+        if greedy:
+            actions = probs.argmax(axis=1)
+        else:  # inverse-CDF sampling, scaled by the total so float32 round-off cannot overflow
+            cdf = probs.cumsum(axis=1)
+            actions = (cdf <= rng.random((num_envs, 1)) * cdf[:, -1:]).sum(axis=1)
+        next_obs, rewards, terminations, truncations, infos = vector_env.step(actions)
+        # The step after an episode ends only restarts that env (Gymnasium's next-step
+        # autoreset): its action is ignored, so it is no sample. Envs done with their share idle.
+        valid = (remaining > 0) & ~restarting
+        restarting = terminations | truncations
+        dones = restarting & valid
+        steps.append((obs, actions, rewards, dones, valid))
+        if "is_success" in infos:
+            successes.append(infos["is_success"])
+        remaining -= dones
+        obs = next_obs
+    keys = ("obs", "actions", "rewards", "dones", "valid")
+    batch = {
+        key: np.array(column) for key, column in zip(keys, zip(*steps, strict=True), strict=True)
+    }
+    # Episode statistics: walk each env's valid steps in time order; dones split them.
+    by_env = batch["valid"].T
+    ends = np.flatnonzero(batch["dones"].T[by_env])
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    batch["episode_returns"] = np.add.reduceat(batch["rewards"].T[by_env], starts)
+    batch["episode_lengths"] = ends - starts + 1
+    has_success = len(successes) == len(steps)
+    batch["episode_successes"] = np.array(successes).T[by_env][ends] if has_success else None
+    return batch
+
+
+def returns_to_go(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:
+    """Discounted return from each step to the end of its episode; `dones` marks last steps."""
+    returns = np.zeros(rewards.shape)
+    future = np.zeros(rewards.shape[1:])
+    for t in reversed(range(len(rewards))):
+        future = rewards[t] + gamma * future * ~dones[t]
+        returns[t] = future
+    return returns
+
+
+def normalize(x: torch.Tensor) -> torch.Tensor:
+    return (x - x.mean()) / (x.std(correction=0) + 1e-8)
+
+
+def compute_loss(agent: Agent, obs, actions, returns, args: Args):
+    """The loss on a batch of samples, and the scalars to log for it."""
+    logits = agent(obs)
+    distribution = Categorical(logits=logits)
+    log_probs, entropy = distribution.log_prob(actions), distribution.entropy().mean()
+    if args.normalize_returns:
+        # Raw returns here span about -200..+100: unnormalised, their scale swamps the
+        # gradient and the policy does not converge.
+        returns = normalize(returns)
+    policy_loss = -(log_probs * returns).mean()
+    loss = policy_loss
+    return loss, {"losses/policy_loss": policy_loss.item(), "losses/entropy": entropy.item()}
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    rng = np.random.default_rng(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    vector_env = make_envs(args.env_id, args.num_envs)
+    eval_env = make_envs(args.env_id, args.num_envs)
+    obs_space = vector_env.single_observation_space
+    agent = Agent(obs_space, vector_env.single_action_space.n, args.hidden_size).to(device)
+    if args.load_model is not None:
+        try:
+            agent.load_state_dict(torch.load(args.load_model, map_location=device))
+        except (OSError, RuntimeError, ValueError) as error:
+            first_line = str(error).strip().splitlines()[0]
+            raise SystemExit(f"error: cannot load {args.load_model}: {first_line}") from None
+
+    vector_env.reset(seed=args.seed)
+    eval_env.reset(seed=args.seed + 10_000)  # evaluation never replays a training seed
+
+    unix_time = int(time.time())
+    while True:  # never reuse another run's folder
+        run_dir = os.path.join(
+            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}"
+        )
+        try:
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            unix_time += 1
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+
+    # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
+    num_updates = 0 if args.load_model else -(-args.total_episodes // args.episodes_per_batch)
+    global_step, train_seconds = 0, 0.0
+    # TensorBoard's pure-Python writer costs about 25 us a scalar, so scalars are buffered
+    # and written at each progress report, outside the timed training loop.
+    pending_logs, report_every = [], max(1, num_updates // 10)
+    started = time.perf_counter()
+    for update in range(1, num_updates + 1):
+        num_episodes = min(
+            args.episodes_per_batch, args.total_episodes - (update - 1) * args.episodes_per_batch
+        )
+        batch = collect_episodes(
+            vector_env, rollout_policy(agent, obs_space, device), num_episodes, rng
+        )
+        valid = batch["valid"]
+        global_step += int(valid.sum())
+        returns = returns_to_go(batch["rewards"], batch["dones"], args.gamma)[valid]
+        obs = torch.as_tensor(batch["obs"][valid], device=device)
+        actions = torch.as_tensor(batch["actions"][valid], device=device)
+        returns = torch.as_tensor(returns, dtype=torch.float32, device=device)
+
+        loss, losses = compute_loss(agent, obs, actions, returns, args)
+
+        optimizer.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+        optimizer.step()
+
+        pending_logs.append(
+            (global_step, batch["episode_returns"], batch["episode_lengths"], losses)
+        )
+        stop = args.total_timesteps is not None and global_step >= args.total_timesteps
+        is_eval_update = args.eval_interval and update % args.eval_interval == 0
+        if update % report_every == 0 or update == num_updates or stop or is_eval_update:
+            train_seconds += time.perf_counter() - started
+            for step, episode_returns, episode_lengths, scalars in pending_logs:
+                for episode_return, length in zip(episode_returns, episode_lengths, strict=True):
+                    writer.add_scalar("charts/episodic_return", episode_return, step)
+                    writer.add_scalar("charts/episodic_length", length, step)
+                for tag, value in scalars.items():
+                    writer.add_scalar(tag, value, step)
+            writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
+            if is_eval_update:
+                greedy = collect_episodes(
+                    eval_env, rollout_policy(agent, obs_space, device),
+                    args.interval_eval_episodes, rng, greedy=True,
+                )  # fmt: skip
+                writer.add_scalar(
+                    "charts/greedy_return", greedy["episode_returns"].mean(), global_step
+                )
+                writer.add_scalar("charts/train_seconds", train_seconds, global_step)
+            recent = np.concatenate([log[1] for log in pending_logs])[-100:]
+            print(
+                f"update={update}/{num_updates} global_step={global_step} "
+                f"mean_return={recent.mean():.2f} entropy={losses['losses/entropy']:.3f} "
+                f"SPS={int(global_step / train_seconds)}"
+            )
+            pending_logs.clear()
+            started = time.perf_counter()
+        if stop:
+            break
+
+    evaluation = collect_episodes(
+        eval_env, rollout_policy(agent, obs_space, device), args.eval_episodes, rng, greedy=True
+    )
+    returns, successes = evaluation["episode_returns"], evaluation["episode_successes"]
+    for episode, episode_return in enumerate(returns):
+        writer.add_scalar("eval/episodic_return", episode_return, episode)
+    summary = {"eval_mean_return": float(np.mean(returns))}
+    if successes is not None:
+        summary["eval_success_rate"] = float(np.mean(successes))
+        writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
+    print(
+        f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
+        f"(std {np.std(returns):.3f}), mean length {np.mean(evaluation['episode_lengths']):.1f}"
+    )
+    if args.save_model:
+        torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
+        print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+
+    vector_env.close()
+    eval_env.close()
+    writer.close()
+    summary.update(train_seconds=train_seconds, env_steps=global_step)
+    print(
+        "summary "
+        + " ".join(
+            f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
+        )
+        + f" run_dir={run_dir}"
+    )

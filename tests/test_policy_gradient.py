@@ -1,0 +1,287 @@
+"""REINFORCE and A2C: the pieces they share, what sets them apart, and both scripts end to end."""
+
+import importlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from scripttools import assert_user_error, read_scalars, run_script
+
+import a2c
+import envs
+import reinforce
+
+SCRIPTS = [reinforce, a2c]
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_returns_to_go_on_hand_made_rewards(module):
+    # Two envs side by side: env 0 runs one 3-step episode, env 1 two 2-step episodes.
+    rewards = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 5.0], [0.0, 1.0]])
+    dones = np.array([[False, False], [False, True], [True, False], [False, True]])
+    returns = module.returns_to_go(rewards, dones, 0.5)
+    np.testing.assert_allclose(returns[:3, 0], [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3])
+    np.testing.assert_allclose(returns[:, 1], [1 + 0.5 * 1, 1, 5 + 0.5 * 1, 1])
+    assert module.returns_to_go(rewards, dones, 1.0)[0, 0] == 6.0
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_normalize(module):
+    x = torch.tensor([1.0, 2.0, 3.0, 10.0])
+    z = module.normalize(x)
+    assert z.mean().abs() < 1e-6 and (z.std(correction=0) - 1).abs() < 1e-6
+    assert torch.equal(module.normalize(torch.full((3,), 7.0)), torch.zeros(3))
+
+
+def one_step(module, args, obs, actions, returns):
+    torch.manual_seed(0)
+    agent = module.Agent(gym.spaces.Discrete(3), 2, 8)
+    before = agent.action_probs(obs).detach()
+    loss, _ = module.compute_loss(agent, obs, actions, returns, args)
+    optimizer = torch.optim.SGD(agent.parameters(), lr=0.5)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return before, agent.action_probs(obs).detach()
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_a_positive_weight_makes_its_action_more_probable(module):
+    obs, actions = torch.tensor([1, 1]), torch.tensor([0, 1])
+    before, after = one_step(module, module.Args(), obs, actions, torch.tensor([5.0, -5.0]))
+    assert after[0, 0] > before[0, 0] and after[1, 1] < before[1, 1]
+    before, after = one_step(module, module.Args(), obs, actions, torch.tensor([-5.0, 5.0]))
+    assert after[0, 0] < before[0, 0]
+
+
+def test_reinforce_loss_and_its_normalisation_switch():
+    torch.manual_seed(0)
+    agent = reinforce.Agent(gym.spaces.Discrete(3), 2, 8)
+    obs, actions, returns = (
+        torch.tensor([0, 1, 2]),
+        torch.tensor([0, 1, 1]),
+        torch.tensor([-100.0, 0.0, 50.0]),
+    )
+    log_probs = torch.log(agent.action_probs(obs)[torch.arange(3), actions])
+    for normalize in [True, False]:
+        args = reinforce.Args(normalize_returns=normalize)
+        loss, logs = reinforce.compute_loss(agent, obs, actions, returns, args)
+        weights = reinforce.normalize(returns) if normalize else returns
+        assert loss.item() == pytest.approx(-(log_probs * weights).mean().item(), rel=1e-5)
+        assert logs["losses/policy_loss"] == pytest.approx(loss.item())
+        assert set(logs) == {"losses/policy_loss", "losses/entropy"}
+
+
+def test_a2c_critic_target_switch_and_advantage():
+    torch.manual_seed(0)
+    agent = a2c.Agent(gym.spaces.Discrete(3), 2, 8)
+    obs, actions, returns = (
+        torch.tensor([0, 1, 2, 0]),
+        torch.tensor([0, 1, 1, 0]),
+        torch.tensor([-100.0, 0.0, 50.0, 20.0]),
+    )
+    logits, values = agent(obs)
+    values = values.detach()
+    for normalize_target in [True, False]:
+        args = a2c.Args(normalize_critic_target=normalize_target, entropy_coef=0.0)
+        loss, logs = a2c.compute_loss(agent, obs, actions, returns, args)
+        target = a2c.normalize(returns) if normalize_target else returns
+        assert logs["losses/value_loss"] == pytest.approx(((values - target) ** 2).mean().item())
+        assert logs["charts/return_std"] == pytest.approx(target.std(correction=0).item())
+        advantage = target - values
+        assert logs["charts/advantage_std"] == pytest.approx(advantage.std(correction=0).item())
+        log_probs = torch.log_softmax(logits, -1)[torch.arange(4), actions].detach()
+        policy_loss = -(log_probs * a2c.normalize(advantage)).mean().item()
+        assert logs["losses/policy_loss"] == pytest.approx(policy_loss, rel=1e-5)
+        assert loss.item() == pytest.approx(policy_loss + 0.5 * logs["losses/value_loss"], 1e-5)
+
+
+def test_a2c_actor_loss_does_not_train_the_critic():
+    torch.manual_seed(0)
+    agent = a2c.Agent(gym.spaces.Discrete(3), 2, 8)
+    args = a2c.Args(value_coef=0.0, entropy_coef=0.0)
+    loss, _ = a2c.compute_loss(agent, torch.tensor([0, 1]), torch.tensor([0, 1]),
+                               torch.tensor([1.0, -1.0]), args)  # fmt: skip
+    loss.backward()
+    assert agent.critic.weight.grad is None or not agent.critic.weight.grad.any()
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_discrete_observations_are_one_hot_and_box_ones_are_vectors(module):
+    discrete = module.Agent(gym.spaces.Discrete(5), 3, 16)
+    encoded = discrete.encode(torch.tensor([0, 4]))
+    assert encoded.tolist() == [[1, 0, 0, 0, 0], [0, 0, 0, 0, 1]]
+    assert discrete.trunk[0].in_features == 5
+    box = module.Agent(gym.spaces.Box(-1, 1, (4,)), 2, 16)
+    obs = torch.tensor([[0.5, -0.5, 0.25, 1.0]])
+    assert torch.equal(box.encode(obs), obs) and box.trunk[0].in_features == 4
+    probs = box.action_probs(obs)
+    assert probs.shape == (1, 2) and torch.allclose(probs.sum(-1), torch.ones(1))
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_rollout_policy_table_equals_the_network(module):
+    agent = module.Agent(gym.spaces.Discrete(100), 4, 32)
+    table_policy = module.rollout_policy(agent, gym.spaces.Discrete(100), torch.device("cpu"))
+    obs = np.array([3, 97, 3, 50])
+    expected = agent.action_probs(torch.as_tensor(obs)).detach().numpy()
+    np.testing.assert_allclose(table_policy(obs), expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("num_envs", [1, 3, 10, 16])
+def test_collect_runs_exactly_the_asked_whole_episodes(num_envs):
+    vector_env = envs.make("WindyGrid-v0", num_envs=num_envs)
+    vector_env.reset(seed=0)
+    uniform = np.full((100, 4), 0.25)
+    rng = np.random.default_rng(0)
+    for _ in range(3):  # several batches in a row: each starts from fresh resets
+        batch = reinforce.collect_episodes(vector_env, lambda obs: uniform[obs], 10, rng)
+        valid, dones = batch["valid"], batch["dones"]
+        assert len(batch["episode_returns"]) == 10 and dones.sum() == 10
+        assert batch["episode_lengths"].sum() == valid.sum()
+        assert not (dones & ~valid).any()
+        # env i ran its fixed share of the 10 episodes
+        share = [10 // num_envs + (i < 10 % num_envs) for i in range(num_envs)]
+        assert dones.sum(axis=0).tolist() == share
+        for env in range(num_envs):  # every episode starts at the start cell
+            steps = np.flatnonzero(valid[:, env])
+            if len(steps):
+                starts = [steps[0], *(steps[1:][dones[steps[:-1], env]])]
+                assert all(batch["obs"][t, env] == 0 for t in starts)
+        rewards = batch["rewards"]
+        assert batch["episode_returns"].sum() == pytest.approx(rewards[valid].sum())
+        assert set(batch["episode_successes"]) <= {True, False}
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])
+def test_collect_on_builtin_vector_envs(env_id):
+    vector_env = reinforce.make_envs(env_id, 4)
+    vector_env.reset(seed=0)
+    agent = reinforce.Agent(
+        vector_env.single_observation_space, vector_env.single_action_space.n, 8
+    )
+    policy = reinforce.rollout_policy(
+        agent, vector_env.single_observation_space, torch.device("cpu")
+    )
+    batch = reinforce.collect_episodes(vector_env, policy, 6, np.random.default_rng(0))
+    assert len(batch["episode_returns"]) == 6 and batch["episode_successes"] is None
+    if env_id == "CartPole-v1":  # +1 a step: returns equal lengths
+        np.testing.assert_array_equal(batch["episode_returns"], batch["episode_lengths"])
+    assert batch["obs"].shape[1:] == (4, vector_env.single_observation_space.shape[0])
+
+
+def test_sampling_follows_the_probabilities_and_greedy_takes_the_mode():
+    vector_env = envs.make("WindyGrid-v0", num_envs=10)
+    vector_env.reset(seed=0)
+    probs = np.array([0.1, 0.2, 0.3, 0.4], dtype=np.float32)
+    table = np.tile(probs, (100, 1))
+    batch = reinforce.collect_episodes(vector_env, lambda o: table[o], 20, np.random.default_rng(1))
+    actions = batch["actions"][batch["valid"]]
+    frequencies = np.bincount(actions, minlength=4) / len(actions)
+    assert np.abs(frequencies - probs).max() < 4 * np.sqrt(0.25 / len(actions))
+    greedy = reinforce.collect_episodes(vector_env, lambda o: table[o], 10, None, greedy=True)
+    assert (greedy["actions"][greedy["valid"]] == 3).all()
+
+
+@pytest.fixture(scope="module", params=["reinforce", "a2c"])
+def small_runs(request, tmp_path_factory):
+    name = request.param
+    runs = str(tmp_path_factory.mktemp(name))
+    args = ["--total-episodes", "60", "--eval-episodes", "10", "--seed", "2", "--runs-dir", runs]
+    with ThreadPoolExecutor(2) as pool:
+        first, second = pool.map(
+            lambda extra: run_script(f"{name}.py", *args, *extra),
+            [["--save-model"], []],
+        )
+    return name, first, second
+
+
+def test_script_end_to_end(small_runs):
+    name, result, _ = small_runs
+    summary = result.summary
+    expected = ["eval_mean_return", "eval_success_rate", "train_seconds", "env_steps", "run_dir"]
+    assert list(summary) == expected
+    run_dir = summary["run_dir"]
+    assert os.path.basename(run_dir).startswith(f"WindyGrid-v0__{name}__2__")
+    scalars = read_scalars(run_dir)
+    assert len(scalars["charts/episodic_return"]) == 60
+    assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
+    assert scalars["charts/episodic_return"][-1][0] == summary["env_steps"]
+    assert len(scalars["losses/policy_loss"]) == len(scalars["losses/entropy"]) == 6
+    assert scalars["charts/SPS"] and "charts/greedy_return" not in scalars
+    evals = [v for _, v in scalars["eval/episodic_return"]]
+    assert len(evals) == 10 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
+    assert scalars["eval/success_rate"][0][1] == pytest.approx(summary["eval_success_rate"])
+    if name == "a2c":
+        assert len(scalars["losses/value_loss"]) == 6
+        stds = [v for _, v in scalars["charts/return_std"]]
+        assert stds == pytest.approx([1.0] * 6, abs=1e-4)  # the normalised return
+        assert len(scalars["charts/advantage_std"]) == 6
+        assert "first 50 updates: std(return) 1.000" in result.stdout
+    else:
+        assert "losses/value_loss" not in scalars
+
+
+def test_same_seed_same_logged_returns(small_runs):
+    _, first, second = small_runs
+    assert first.summary["run_dir"] != second.summary["run_dir"]
+    logs = [read_scalars(r.summary["run_dir"]) for r in (first, second)]
+    for tag in ["charts/episodic_return", "losses/policy_loss", "eval/episodic_return"]:
+        assert logs[0][tag] == logs[1][tag]
+
+
+def test_saved_model_evaluates_again_without_training(small_runs, tmp_path):
+    name, first, _ = small_runs
+    model = os.path.join(first.summary["run_dir"], "agent.pt")
+    module = importlib.import_module(name)
+    agent = module.Agent(gym.spaces.Discrete(100), 4, 128)
+    agent.load_state_dict(torch.load(model))  # a plain state_dict
+    again = run_script(
+        f"{name}.py", "--load-model", model, "--eval-episodes", "10", "--seed", "2",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert again.summary["env_steps"] == 0
+    # the same seeded evaluation episodes as at the end of training
+    assert again.summary["eval_mean_return"] == first.summary["eval_mean_return"]
+    assert again.summary["eval_success_rate"] == first.summary["eval_success_rate"]
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_runs_on_a_box_observation_env(name, tmp_path):
+    result = run_script(
+        f"{name}.py", "--env-id", "CartPole-v1", "--total-episodes", "20", "--num-envs", "4",
+        "--episodes-per-batch", "4", "--eval-episodes", "4", "--eval-interval", "2",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert "eval_success_rate" not in result.summary
+    scalars = read_scalars(result.summary["run_dir"])
+    assert len(scalars["losses/policy_loss"]) == 5
+    assert len(scalars["charts/greedy_return"]) == 2  # after updates 2 and 4
+    assert len(scalars["charts/train_seconds"]) == 2
+    assert 8 <= result.summary["eval_mean_return"] <= 500
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_bad_input_is_one_clear_line(name, tmp_path):
+    bad_model = tmp_path / "agent.pt"
+    torch.save(a2c.Agent(gym.spaces.Discrete(16), 4, 8).state_dict(), bad_model)
+    cases = [
+        (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
+        (["--env-id", "NoSuchEnv-v0"], ["cannot make environment"]),
+        (["--num-envs", "0"], ["--num-envs"]),
+        (["--episodes-per-batch", "0", "--gamma", "1.5"], ["--episodes-per-batch", "--gamma"]),
+        (["--load-model", "missing.pt"], ["no such file", "missing.pt"]),
+        (["--load-model", str(bad_model)], ["cannot load", "agent.pt"]),
+    ]
+    runs = tmp_path / "runs"
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(
+            lambda case: run_script(f"{name}.py", *case[0], "--runs-dir", str(runs), check=False),
+            cases,
+        ))  # fmt: skip
+    for (_, fragments), result in zip(cases, results, strict=True):
+        assert_user_error(result, *fragments)
+    assert not runs.exists()  # a rejected run writes nothing
