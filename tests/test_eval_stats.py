@@ -1,0 +1,482 @@
+"""Tests for eval_stats.py: the definitions against scipy and a reference bootstrap loop, the
+SPEC's worked example, interval coverage, event-file reading, and the CLI end to end (outputs
+and every bad-input case). Event files are written here with SummaryWriter."""
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.stats
+from scripttools import assert_user_error, run_script
+from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as tb_masked_crc
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
+from tensorboard.util import tensor_util
+from torch.utils.tensorboard import SummaryWriter
+
+import eval_stats as es
+
+
+def write_run(root, env_id, algorithm, seed, eval_returns=(), train_returns=(), success=None):
+    """A run folder as the project's scripts write it; returns its path."""
+    run_dir = Path(root) / f"{env_id}__{algorithm}__{seed}__{1700000000 + seed}"
+    writer = SummaryWriter(str(run_dir))
+    for episode, value in enumerate(train_returns):
+        writer.add_scalar("charts/episodic_return", value, 10 * (episode + 1))
+    for episode, value in enumerate(eval_returns):
+        writer.add_scalar("eval/episodic_return", value, episode)
+    if success is not None:
+        writer.add_scalar("eval/success_rate", success, 0)
+    writer.add_scalar("charts/SPS", 1234.0, 10)
+    writer.close()
+    return run_dir
+
+
+def event_file(run_dir: Path) -> Path:
+    (path,) = run_dir.glob("events.out.tfevents.*")
+    return path
+
+
+def run_cli(*args):
+    return run_script("eval_stats.py", *map(str, args), check=False)
+
+
+def reference_metrics(matrix: np.ndarray, gamma: float) -> np.ndarray:
+    """rliable's metrics on a (runs, tasks) matrix, written the obvious way."""
+    median = np.median(matrix[:, 0]) if matrix.shape[1] == 1 else np.median(matrix.mean(axis=0))
+    return np.array(
+        [
+            scipy.stats.trim_mean(matrix, 0.25, axis=None),
+            matrix.mean(axis=0).mean(),
+            median,
+            gamma - np.mean(np.minimum(matrix, gamma)),
+        ]
+    )
+
+
+def ones(sizes):
+    return [np.ones((1, n), dtype=np.int64) for n in sizes]
+
+
+# --- definitions ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("runs, tasks", [(1, 1), (2, 1), (7, 1), (10, 1), (8, 4), (5, 3)])
+def test_point_estimates_match_scipy_and_rliable(runs, tasks):
+    matrix = np.random.default_rng(runs * 10 + tasks).normal(60, 30, (runs, tasks))
+    columns = [np.sort(matrix[:, t]) for t in range(tasks)]
+    ours = es.summary_metrics(columns, ones([runs] * tasks), 100.0)[0]
+    np.testing.assert_allclose(ours, reference_metrics(matrix, 100.0), rtol=1e-12)
+    assert ours[0] == pytest.approx(scipy.stats.trim_mean(matrix.ravel(), 0.25), rel=1e-12)
+
+
+def test_vectorised_metrics_equal_a_loop_over_the_same_resamples():
+    rng = np.random.default_rng(3)
+    columns = [np.sort(rng.normal(50, 20, 9)) for _ in range(3)]
+    counts = [es.resample_counts(rng, 9, 200) for _ in columns]
+    ours = es.summary_metrics(columns, counts, 100.0)
+    for rep in range(200):
+        resampled = np.stack(
+            [np.repeat(x, c[rep]) for x, c in zip(columns, counts, strict=True)], axis=1
+        )
+        np.testing.assert_allclose(ours[rep], reference_metrics(resampled, 100.0), rtol=1e-10)
+    assert all((c.sum(axis=1) == 9).all() for c in counts)
+
+
+def test_interval_matches_reference_stratified_bootstrap_within_monte_carlo_error():
+    """The same percentile interval as rliable's loop: resample runs within each task."""
+    runs, tasks, reps = 8, 4, 2000
+    matrix = np.random.default_rng(5).gamma(2.0, 25.0, (runs, tasks))
+    rng = np.random.default_rng(6)
+    loop = []
+    for _ in range(reps):
+        rows = rng.integers(0, runs, size=(runs, tasks))  # rliable: np.random.choice per cell
+        loop.append(reference_metrics(np.take_along_axis(matrix, rows, axis=0), 100.0))
+    ref_low, ref_high = np.percentile(loop, [2.5, 97.5], axis=0)
+    columns = [np.sort(matrix[:, t]) for t in range(tasks)]
+    point, low, high = es.bootstrap(
+        lambda c: es.summary_metrics(columns, c, 100.0), [runs] * tasks, reps, es.rng_for(1, "x")
+    )
+    np.testing.assert_allclose(point, reference_metrics(matrix, 100.0), rtol=1e-12)
+    tolerance = 0.1 * (ref_high - ref_low)  # about 5 Monte-Carlo standard errors at 2,000 reps
+    assert (np.abs(low - ref_low) < tolerance).all() and (np.abs(high - ref_high) < tolerance).all()
+
+
+def test_interval_coverage_on_a_known_distribution():
+    """95% intervals of the mean and IQM of N(10, 2) samples cover 10 about 95% of the time."""
+    rng = np.random.default_rng(7)
+    trials, covered = 200, np.zeros(2)
+    for _ in range(trials):
+        x = np.sort(rng.normal(10.0, 2.0, 30))
+        _, low, high = es.bootstrap(
+            lambda c, x=x: es.summary_metrics([x], c, None), [30], 1000, rng
+        )
+        covered += (low[:2] <= 10.0) & (high[:2] >= 10.0)
+    rate = covered / trials
+    assert ((rate >= 0.88) & (rate <= 0.99)).all(), rate
+
+
+def test_spec_worked_example():
+    """SPEC: 8 seeds from N(320, 25) and 2 failed from N(40, 15), numpy default_rng(0)."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(320, 25, 8), rng.normal(40, 15, 2)])
+    point, low, high = es.bootstrap(
+        lambda c: es.summary_metrics([np.sort(x)], c, None), [10], 20_000, es.rng_for(1, "spec")
+    )
+    iqm, mean, median, _ = point
+    assert round(mean, 1) == 268.1
+    assert round(median, 1) == 322.9
+    # The IQM here is trim_mean(x, 0.25) = 322.35, as rliable defines it: the mean of the
+    # middle 6 of 10 sorted runs. SPEC's 322.9 is the mean of the values between the 25th and
+    # 75th np.percentile (the middle 4), another definition that this script does not follow.
+    assert iqm == pytest.approx(scipy.stats.trim_mean(x, 0.25), rel=1e-12)
+    assert round(iqm, 2) == 322.35
+    q1, q3 = np.percentile(x, [25, 75])
+    assert round(x[(x >= q1) & (x <= q3)].mean(), 1) == 322.9
+    # SPEC's interval (179.2, 331.9) is x[rng.integers(0, 10, (10000, 10))].mean(1) with
+    # default_rng(0); other draws agree within Monte-Carlo error (about 0.4 and 0.1 here).
+    assert abs(low[1] - 179.2) < 2.0 and abs(high[1] - 331.9) < 1.0
+
+
+def test_probability_of_improvement_matches_mann_whitney():
+    rng = np.random.default_rng(8)
+    xs = [np.sort(rng.integers(0, 6, 7).astype(float)) for _ in range(3)]  # ties on purpose
+    ys = [np.sort(rng.integers(0, 6, 5).astype(float)) for _ in range(3)]
+    ours = es.improvement_probability(xs, ys, ones([7, 7, 7, 5, 5, 5]))[0]
+    expected = np.mean(
+        [
+            scipy.stats.mannwhitneyu(x, y, alternative="greater")[0] / 35
+            for x, y in zip(xs, ys, strict=True)
+        ]
+    )
+    assert ours == pytest.approx(expected, rel=1e-12)
+    same = [np.array([1.0, 2.0, 3.0])]
+    assert es.improvement_probability(same, same, ones([3, 3]))[0] == 0.5
+
+
+def test_performance_profile_is_the_fraction_above_tau_averaged_over_tasks():
+    tasks = [np.array([10.0, 50.0, 90.0]), np.array([20.0, 60.0, 70.0, 80.0])]
+    taus = np.array([0.0, 50.0, 75.0, 100.0])
+    fractions = es.profile_fractions(tasks, ones([3, 4]), taus)[0]
+    np.testing.assert_allclose(fractions, [1.0, (1 / 3 + 3 / 4) / 2, (1 / 3 + 1 / 4) / 2, 0.0])
+
+
+def test_one_run_is_degenerate_and_equal_scores_give_a_zero_width_interval():
+    statistic = lambda c: es.summary_metrics([np.array([42.0])], c, 100.0)  # noqa: E731
+    point, low, high = es.bootstrap(statistic, [1], 100, np.random.default_rng(0))
+    assert low is None and high is None and point[0] == 42.0
+    equal = np.full(7, 0.1)  # 0.1 does not sum exactly: the result must still be exact
+    point, low, high = es.bootstrap(
+        lambda c: es.summary_metrics([equal, equal[:5]], c, 100.0), [7, 5], 500, es.rng_for(0)
+    )
+    assert (low == point).all() and (high == point).all() and point[1] == 0.1
+
+
+def test_curve_helpers():
+    edges = np.array([0.0, 10.0, 20.0, 30.0, 40.0])
+    binned = es.binned_curve(
+        np.array([12.0, 15.0, 35.0, 45.0]), np.array([1.0, 3.0, 5.0, 9.0]), edges
+    )
+    np.testing.assert_allclose(binned, [2.0, 2.0, 2.0, 5.0])  # empty bins hold the level
+    y = np.random.default_rng(9).normal(size=120)
+    smooth = es.moving_average(y, 50)
+    np.testing.assert_allclose(smooth[49:], np.convolve(y, np.ones(50) / 50, mode="valid"))
+    assert smooth[0] == y[0]
+    curves = np.random.default_rng(10).normal(size=(6, 4))
+    np.testing.assert_allclose(
+        es.curve_iqm(curves, ones([6]))[0], scipy.stats.trim_mean(curves, 0.25, axis=0)
+    )
+
+
+# --- scores and normalisation ----------------------------------------------------------
+
+
+def test_normalisation_and_references():
+    refs = es.parse_references([], [])
+    np.testing.assert_allclose(
+        es.normalise(np.array([-94.58, 80.21]), refs["WindyGrid-v0"]), [0, 100]
+    )
+    assert refs["Hopper-v5"] == (-20.272305, 3234.3) and refs["CartPole-v1"][1] == 500.0
+    refs = es.parse_references(["WindyGrid-v0=-100", "New-v0=-5"], ["New-v0=5"])
+    assert refs["WindyGrid-v0"] == (-100.0, 80.21) and refs["New-v0"] == (-5.0, 5.0)
+    assert es.parse_references(["New-v0=0"], ["New-v0=1"], builtin=False) == {"New-v0": (0.0, 1.0)}
+    assert "WindyGrid-v0" in es.validate(es.Args(tag="eval/expected_return"))
+    assert es.validate(es.Args(tag="eval/success_rate")) == {}  # not a return: no built-ins
+    for random, expert, message in [
+        (["New-v0=1"], [], "give --expert-score too"),
+        (["New-v0"], [], "ENV=NUMBER"),
+        (["=3"], [], "ENV=NUMBER"),
+        ([], ["WindyGrid-v0=abc"], "ENV=NUMBER"),
+        (["New-v0=2"], ["New-v0=2"], "equal"),
+    ]:
+        with pytest.raises(SystemExit, match=message):
+            es.parse_references(random, expert)
+
+
+def test_run_score_sources():
+    train = (np.arange(150), np.concatenate([np.zeros(50), np.full(100, 7.0)]))
+    evaluation = (np.arange(4), np.array([1.0, 2.0, 3.0, 4.0]))
+    assert es.run_score({"charts/episodic_return": train}, None, 100) == (
+        7.0,
+        "charts/episodic_return",
+    )
+    both = {"charts/episodic_return": train, "eval/episodic_return": evaluation}
+    assert es.run_score(both, None, 100) == (2.5, "eval/episodic_return")
+    assert es.run_score(both, "charts/episodic_return", 120) == (
+        100 * 7.0 / 120,
+        "charts/episodic_return",
+    )
+    with pytest.raises(LookupError, match="no eval/other"):
+        es.run_score(both, "eval/other", 100)
+    with pytest.raises(LookupError, match="nan"):
+        es.run_score({"eval/episodic_return": (np.arange(1), np.array([np.nan]))}, None, 100)
+
+
+# --- event files ------------------------------------------------------------------------
+
+
+def test_crc_matches_tensorboard():
+    rows = np.random.default_rng(11).integers(0, 256, size=(20, 13), dtype=np.uint8)
+    assert list(es.masked_crc32c(rows)) == [tb_masked_crc(bytes(row)) for row in rows]
+
+
+def test_reads_every_scalar(tmp_path):
+    values = np.random.default_rng(12).normal(0, 100, 3000).astype(np.float32)
+    run = write_run(
+        tmp_path, "CartPole-v1", "a2c", 0, eval_returns=[1.5, 2.5], train_returns=values
+    )
+    scalars, notes = es.read_run_scalars(run)
+    steps, read = scalars["charts/episodic_return"]
+    assert notes == [] and len(read) == 3000 and (steps == 10 * np.arange(1, 3001)).all()
+    np.testing.assert_array_equal(read, values)  # float32 round trip, exact
+    np.testing.assert_array_equal(scalars["eval/episodic_return"][1], [1.5, 2.5])
+
+
+def test_reads_tensor_scalars_written_by_other_libraries(tmp_path):
+    run_dir = tmp_path / "Other-v0__tf_agent__0__1700000000"
+    writer = EventFileWriter(str(run_dir))
+    for step, value in enumerate([3.0, 4.0, 8.0]):
+        tensor = tensor_util.make_tensor_proto(np.float32(value))
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag="ret", tensor=tensor)])
+        writer.add_event(event_pb2.Event(step=step, wall_time=0.0, summary=summary))
+    writer.close()
+    scalars, _ = es.read_run_scalars(run_dir)
+    assert es.run_score(scalars, "ret", 2) == (6.0, "ret")
+
+
+def test_truncated_last_record_is_read_up_to_the_cut(tmp_path):
+    run = write_run(tmp_path, "CartPole-v1", "a2c", 0, train_returns=np.arange(40.0))
+    path = event_file(run)
+    whole = path.read_bytes()
+    last = 16 + len(es.read_event_records(path)[0][-1])  # the charts/SPS record
+    # Cut inside the last record's payload CRC, its payload, its header; then into the one before.
+    for cut, returns_left in [(1, 40), (last // 2, 40), (last - 5, 40), (last + 2, 39)]:
+        path.write_bytes(whole[:-cut])
+        scalars, notes = es.read_run_scalars(run)
+        assert len(notes) == 1 and "cut short" in notes[0]
+        assert "charts/SPS" not in scalars
+        np.testing.assert_array_equal(scalars["charts/episodic_return"][1], np.arange(returns_left))
+
+
+def test_corrupt_event_files_raise_a_clear_error(tmp_path):
+    run = write_run(tmp_path, "CartPole-v1", "a2c", 0, train_returns=np.arange(40.0))
+    path = event_file(run)
+    payload = bytearray(path.read_bytes())
+    for position in (len(payload) // 2, 3):  # inside a record; inside the first length field
+        damaged = bytearray(payload)
+        damaged[position] ^= 0xFF
+        path.write_bytes(bytes(damaged))
+        with pytest.raises(es.CorruptEventFile, match="fails its checksum"):
+            es.read_run_scalars(run)
+    path.write_bytes(np.random.default_rng(13).bytes(500))
+    with pytest.raises(es.CorruptEventFile, match=str(path.name)):
+        es.read_run_scalars(run)
+
+
+def test_run_discovery(tmp_path):
+    with pytest.raises(SystemExit, match="does not exist"):
+        es.find_run_dirs([str(tmp_path / "missing")], tmp_path / "_stats")
+    with pytest.raises(SystemExit, match="no run folders"):
+        es.find_run_dirs([str(tmp_path)], tmp_path / "_stats")
+    run = write_run(tmp_path / "sweep", "CartPole-v1", "a2c", 0, eval_returns=[1.0])
+    write_run(tmp_path / "_stats", "CartPole-v1", "a2c", 1, eval_returns=[1.0])  # the output
+    (tmp_path / "notes").mkdir()
+    found = es.find_run_dirs([str(tmp_path), str(tmp_path / "sweep")], tmp_path / "_stats")
+    assert found == [run]
+
+
+# --- the command line, end to end ---------------------------------------------------------
+
+# (env, algorithm) -> per-seed eval returns (two episodes each, exact in float32)
+EVAL_SCORES = {
+    ("WindyGrid-v0", "a2c"): [60.0, 70.0, 75.0, 80.0],
+    ("WindyGrid-v0", "reinforce"): [40.0, 50.0, 55.0, 65.0],
+    ("CartPole-v1", "a2c"): [500.0, 500.0, 500.0],
+    ("CartPole-v1", "reinforce"): [100.0, 200.0, 300.0],
+    ("Hopper-v5", "decision_transformer_eval"): [1600.0],
+    ("Custom-v0", "a2c"): [1.0, 2.0],
+    ("Other-v0", "a2c"): [5.0, 6.0],
+}
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    """One CLI run over a folder holding every kind of input, its outputs parsed."""
+    root = tmp_path_factory.mktemp("cli") / "runs"
+    rng = np.random.default_rng(14)
+    for (env_id, algorithm), scores in EVAL_SCORES.items():
+        for seed, score in enumerate(scores):
+            curve = rng.normal(score, 5.0, 60) if env_id == "WindyGrid-v0" else ()
+            success = 1.0 if env_id == "WindyGrid-v0" else None
+            write_run(root, env_id, algorithm, seed, [score - 1, score + 1], curve, success)
+    # Scored from its last 100 training returns: 50 zeros, then 100 at 30.
+    for seed in range(3):
+        write_run(root, "WindyGrid-v0", "qlearning_tabular", seed, (), [0.0] * 50 + [30.0] * 100)
+    write_run(root, "CartPole-v1", "untagged", 0)  # only charts/SPS
+    corrupt = write_run(root, "CartPole-v1", "broken", 0, [3.0, 4.0])
+    damaged = bytearray(event_file(corrupt).read_bytes())
+    damaged[-10] ^= 0xFF
+    event_file(corrupt).write_bytes(bytes(damaged))
+    truncated = write_run(root, "Custom-v0", "a2c", 7, [8.0, 8.0])
+    event_file(truncated).write_bytes(event_file(truncated).read_bytes()[:-3])  # drops SPS
+    (root / "_stats").mkdir()  # a previous output folder: never read as runs
+    shutil.copytree(root / "Other-v0__a2c__0__1700000000", root / "_stats" / "Other-v0__a2c__9__1")
+
+    result = run_cli(
+        root, "--reps", 400, "--random-score", "Custom-v0=-10", "--expert-score", "Custom-v0=90"
+    )
+    assert result.returncode == 0, result.stderr
+    out = root / "_stats"
+    with open(out / "scores.csv") as file:
+        rows = list(csv.DictReader(file))
+    return {
+        "root": root,
+        "out": out,
+        "stdout": result.stdout,
+        "stats": json.loads((out / "stats.json").read_text()),
+        "rows": rows,
+    }
+
+
+def group(stats, env_id, algorithm):
+    (entry,) = [g for g in stats["groups"] if (g["env_id"], g["algorithm"]) == (env_id, algorithm)]
+    return entry
+
+
+def test_cli_json_shape_and_values(cli_run):
+    stats = cli_run["stats"]
+    for entry in stats["groups"] + stats["aggregate"]:
+        assert set(entry["metrics"]) == {"iqm", "mean", "median", "optimality_gap"}
+        for metric in entry["metrics"].values():
+            assert set(metric) == {"point", "ci_low", "ci_high"}
+    assert {"env_id", "algorithm", "n_runs", "metrics"} <= set(stats["groups"][0])
+    assert {"algorithm", "n_runs", "metrics"} <= set(stats["aggregate"][0])
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    x = np.array(EVAL_SCORES["WindyGrid-v0", "a2c"])
+    assert a2c["n_runs"] == 4 and a2c["success_rate"] == 1.0
+    assert a2c["metrics"]["iqm"]["point"] == pytest.approx(scipy.stats.trim_mean(x, 0.25))
+    assert a2c["metrics"]["optimality_gap"]["point"] == pytest.approx(np.mean(80.21 - x))
+    low, high = a2c["metrics"]["mean"]["ci_low"], a2c["metrics"]["mean"]["ci_high"]
+    assert 60.0 <= low < x.mean() < high <= 80.0
+    qlearning = group(stats, "WindyGrid-v0", "qlearning_tabular")
+    assert qlearning["metrics"]["mean"]["point"] == pytest.approx(30.0)
+    # Groups of a task come sorted by IQM, best first.
+    windy = [g["algorithm"] for g in stats["groups"] if g["env_id"] == "WindyGrid-v0"]
+    assert windy == ["a2c", "reinforce", "qlearning_tabular"]
+
+
+def test_cli_bad_inputs_are_reported_not_fatal(cli_run):
+    stats, stdout = cli_run["stats"], cli_run["stdout"]
+    # All-equal scores: a zero-width interval.
+    equal = group(stats, "CartPole-v1", "a2c")["metrics"]["iqm"]
+    assert equal == {"point": 500.0, "ci_low": 500.0, "ci_high": 500.0}
+    # One seed: the point estimate, the interval marked degenerate.
+    single = group(stats, "Hopper-v5", "decision_transformer_eval")
+    assert single["degenerate_interval"] and single["metrics"]["iqm"]["ci_low"] is None
+    assert single["metrics"]["iqm"]["point"] == 1600.0 and "degenerate" in stdout
+    # Runs without the tag and a corrupt file are skipped with the reason.
+    reasons = {Path(s["run_dir"]).name.split("__")[1]: s["reason"] for s in stats["skipped"]}
+    assert set(reasons) == {"untagged", "broken"}
+    assert "no eval/episodic_return or charts/episodic_return" in reasons["untagged"]
+    assert "corrupt event file" in reasons["broken"] and "fails its checksum" in reasons["broken"]
+    assert "### skipped runs" in stdout and "broken" in stdout
+    # The truncated file is read, with a note; the output folder is not read as runs.
+    assert group(stats, "Custom-v0", "a2c")["n_runs"] == 3
+    assert any("cut short" in note for note in stats["notes"])
+    assert group(stats, "Other-v0", "a2c")["n_runs"] == 2
+
+
+def test_cli_normalised_aggregate(cli_run):
+    stats = cli_run["stats"]
+    by_algorithm = {entry["algorithm"]: entry for entry in stats["aggregate"]}
+    a2c = by_algorithm["a2c"]
+    # Other-v0 has no reference: left out, with a note; Custom-v0's came from the flags.
+    assert a2c["tasks"] == ["CartPole-v1", "Custom-v0", "WindyGrid-v0"]
+    assert any("Other-v0 has no normalisation reference" in n for n in stats["notes"])
+    windy = es.normalise(np.array(EVAL_SCORES["WindyGrid-v0", "a2c"]), (-94.58, 80.21))
+    cartpole = es.normalise(np.full(3, 500.0), es.BUILTIN_REFERENCES["CartPole-v1"])
+    custom = es.normalise(np.array([1.0, 2.0, 8.0]), (-10.0, 90.0))
+    pooled = np.concatenate([windy, cartpole, custom])
+    assert a2c["n_runs"] == 10
+    assert a2c["metrics"]["iqm"]["point"] == pytest.approx(scipy.stats.trim_mean(pooled, 0.25))
+    means = [windy.mean(), cartpole.mean(), custom.mean()]
+    assert a2c["metrics"]["mean"]["point"] == pytest.approx(np.mean(means))
+    assert a2c["metrics"]["median"]["point"] == pytest.approx(np.median(means))
+    gap = np.mean([np.maximum(100 - t, 0).mean() for t in (windy, cartpole, custom)])
+    assert a2c["metrics"]["optimality_gap"]["point"] == pytest.approx(gap)
+    hopper = by_algorithm["decision_transformer_eval"]
+    assert hopper["metrics"]["iqm"]["point"] == pytest.approx(
+        100 * (1600 + 20.272305) / (3234.3 + 20.272305)
+    )
+    pairs = {(p["x"], p["y"]): p for p in stats["probability_of_improvement"]}
+    # WindyGrid: a2c's 60 loses to reinforce's 65 only (15 of 16 pairs); CartPole: 500 wins all.
+    improvement = pairs["a2c", "reinforce"]
+    assert improvement["point"] == pytest.approx((15 / 16 + 1) / 2)
+    assert improvement["tasks"] == ["CartPole-v1", "WindyGrid-v0"]
+    assert 0.5 <= improvement["ci_low"] <= improvement["point"] <= improvement["ci_high"] <= 1
+
+
+def test_cli_csv_table_and_plots(cli_run):
+    rows, stdout, out = cli_run["rows"], cli_run["stdout"], cli_run["out"]
+    assert list(rows[0]) == ["env_id", "algorithm", "seed", "run_dir", "score"]
+    scored = sum(len(s) for s in EVAL_SCORES.values()) + 3 + 1  # + qlearning + truncated run
+    assert len(rows) == scored
+    hopper = [r for r in rows if r["env_id"] == "Hopper-v5"]
+    assert float(hopper[0]["score"]) == 1600.0 and Path(hopper[0]["run_dir"]).is_dir()
+    windy = stdout[stdout.index("### WindyGrid-v0") :].split("###")[1]
+    assert windy.index("| a2c |") < windy.index("| reinforce |") < windy.index("| qlearning")
+    assert "success rate" in windy and "### aggregate" in stdout
+    for name in [
+        "interval_estimates.png",
+        "interval_estimates_WindyGrid-v0.png",
+        "performance_profile.png",
+        "probability_of_improvement.png",
+        "learning_curves_WindyGrid-v0.png",
+    ]:
+        assert (out / name).stat().st_size > 10_000, name
+
+
+def test_cli_errors_are_one_clear_line(tmp_path):
+    assert_user_error(run_cli(tmp_path / "missing"), "does not exist", str(tmp_path / "missing"))
+    write_run(tmp_path, "CartPole-v1", "untagged", 0)
+    result = run_cli(tmp_path)  # every run skipped: the reasons on stdout, then the error
+    assert_user_error(result, "none of the 1 run folders has a score")
+    assert "untagged__0" in result.stdout and "no eval/episodic_return" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        ({"reps": 0}, "--reps must be at least 1, got 0"),
+        ({"last_n": 0}, "--last-n must be at least 1"),
+        ({"seed": -1}, "--seed must be non-negative"),
+        ({"tag": ""}, "--tag must not be empty"),
+        ({"random_score": ("X-v0=1",)}, "X-v0 has one reference score"),
+    ],
+)
+def test_flag_validation(flags, message):
+    with pytest.raises(SystemExit, match=message):
+        es.validate(es.Args(**flags))
