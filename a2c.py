@@ -20,7 +20,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.distributions.categorical import Categorical
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -138,27 +137,34 @@ class Agent(nn.Module):
         return self.actor(self.trunk(self.encode(obs))).softmax(dim=-1)
 
 
-def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device):
-    """The current policy as a NumPy function: observations -> action probabilities.
+def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device, greedy=False):
+    """The current policy as a NumPy function for rollouts: (observations, rng) -> actions.
 
     The policy does not change while a batch is collected, so for Discrete observations every
     state goes through the network once and each step is a table lookup; Box observations
-    take one batched forward pass per step.
+    take one batched forward pass per step. Sampling inverts the CDF with one uniform draw.
     """
+
+    def lookup_table(obs):  # greedy actions, or the cumulative action probabilities
+        with torch.inference_mode():
+            probs = agent.action_probs(torch.as_tensor(obs, device=device)).cpu().numpy()
+        if greedy:
+            return probs.argmax(axis=1)
+        cdf = probs.cumsum(axis=1)
+        cdf[:, -1] = 1.0  # float32 round-off must leave no gap below 1
+        return cdf
+
+    def choose(table, rng):  # inverse-CDF: the first action whose cumulative probability > u
+        return table if greedy else (table > rng.random((len(table), 1))).argmax(axis=1)
+
     if isinstance(obs_space, gym.spaces.Discrete):
-        with torch.inference_mode():
-            table = agent.action_probs(torch.arange(obs_space.n, device=device)).cpu().numpy()
-        return lambda obs: table[obs]
-
-    def probs(obs):
-        with torch.inference_mode():
-            return agent.action_probs(torch.as_tensor(obs, device=device)).cpu().numpy()
-
-    return probs
+        table = lookup_table(np.arange(obs_space.n))
+        return lambda obs, rng: choose(table[obs], rng)
+    return lambda obs, rng: choose(lookup_table(obs), rng)
 
 
-def collect_episodes(vector_env, action_probs, num_episodes: int, rng, greedy: bool = False):
-    """Run exactly `num_episodes` whole episodes from a reset, sampling actions (or greedy).
+def collect_episodes(vector_env, policy, num_episodes: int, rng):
+    """Run exactly `num_episodes` whole episodes from a reset with `policy(obs, rng)`.
 
     Returns per-step arrays of shape (steps, num_envs): obs, actions, rewards, dones (last step
     of an episode) and valid (a real sample), plus each episode's return, length and success.
@@ -167,26 +173,26 @@ def collect_episodes(vector_env, action_probs, num_episodes: int, rng, greedy: b
     # Each env runs a share of the episodes fixed before any starts: keeping whichever
     # episodes finish first instead would over-sample the short ones.
     remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
+    active, episodes_left = remaining > 0, num_episodes
+    # The step after an episode ends only restarts that env (Gymnasium's next-step
+    # autoreset): its action is ignored, so it is no sample.
+    fresh = np.ones(num_envs, dtype=bool)
     obs, _ = vector_env.reset()
-    restarting = np.zeros(num_envs, dtype=bool)
     steps, successes = [], []
-    while remaining.any():
-        probs = action_probs(obs)
-        if greedy:
-            actions = probs.argmax(axis=1)
-        else:  # inverse-CDF sampling, scaled by the total so float32 round-off cannot overflow
-            cdf = probs.cumsum(axis=1)
-            actions = (cdf <= rng.random((num_envs, 1)) * cdf[:, -1:]).sum(axis=1)
+    while episodes_left:
+        actions = policy(obs, rng)
         next_obs, rewards, terminations, truncations, infos = vector_env.step(actions)
-        # The step after an episode ends only restarts that env (Gymnasium's next-step
-        # autoreset): its action is ignored, so it is no sample. Envs done with their share idle.
-        valid = (remaining > 0) & ~restarting
-        restarting = terminations | truncations
-        dones = restarting & valid
+        valid = active & fresh
+        ended = terminations | truncations
+        dones = ended & valid
         steps.append((obs, actions, rewards, dones, valid))
         if "is_success" in infos:
             successes.append(infos["is_success"])
-        remaining -= dones
+        if finished := np.count_nonzero(dones):  # envs done with their share idle till the end
+            episodes_left -= finished
+            remaining -= dones
+            active = remaining > 0
+        fresh = ~ended
         obs = next_obs
     keys = ("obs", "actions", "rewards", "dones", "valid")
     batch = {
@@ -220,8 +226,9 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
 def compute_loss(agent: Agent, obs, actions, returns, args: Args):
     """The loss on a batch of samples, and the scalars to log for it."""
     logits, values = agent(obs)
-    distribution = Categorical(logits=logits)
-    log_probs, entropy = distribution.log_prob(actions), distribution.entropy().mean()
+    log_pi = logits.log_softmax(dim=-1)  # log pi(. | s); torch's Categorical costs a third more
+    log_probs = log_pi.gather(1, actions.long()[:, None]).squeeze(1)
+    entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
     if args.normalize_critic_target:
         # Raw returns here span about -200..+100: regressed on them, the critic's loss swamps
         # the actor's gradient in the shared trunk and the policy fails.
@@ -326,10 +333,8 @@ if __name__ == "__main__":
                     writer.add_scalar(tag, value, step)
             writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
             if is_eval_update:
-                greedy = collect_episodes(
-                    eval_env, rollout_policy(agent, obs_space, device),
-                    args.interval_eval_episodes, rng, greedy=True,
-                )  # fmt: skip
+                greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
+                greedy = collect_episodes(eval_env, greedy_policy, args.interval_eval_episodes, rng)
                 writer.add_scalar(
                     "charts/greedy_return", greedy["episode_returns"].mean(), global_step
                 )
@@ -357,9 +362,8 @@ if __name__ == "__main__":
                 f"({100 * (1 - advantage_std / return_std):.0f}% smaller)"
             )
 
-    evaluation = collect_episodes(
-        eval_env, rollout_policy(agent, obs_space, device), args.eval_episodes, rng, greedy=True
-    )
+    greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
+    evaluation = collect_episodes(eval_env, greedy_policy, args.eval_episodes, rng)
     returns, successes = evaluation["episode_returns"], evaluation["episode_successes"]
     for episode, episode_return in enumerate(returns):
         writer.add_scalar("eval/episodic_return", episode_return, episode)

@@ -10,6 +10,7 @@ for `gymnasium.make_vec`), so `gymnasium.make("envs:WindyGrid-v0")` works from a
 
 from __future__ import annotations
 
+import bisect
 from typing import Any
 
 import gymnasium as gym
@@ -60,8 +61,8 @@ class WindyGrid(gym.Env):
         self.observation_space = spaces.Discrete(num_states)
         self.action_space = spaces.Discrete(len(MOVES))
 
-        # Everything about a move is tabulated once, so a step is three lookups.
-        # next_state[s, a, k]: k = 0 the intended move, k = 1, 2 the two deflections.
+        # Everything about a move is tabulated once, so a step is a few lookups.
+        # next_state[s, a, k]: k = 0, 1 the two deflections, k = 2 the intended move.
         def clipped_move(state: int, move: int) -> int:
             row = min(max(state // size + MOVES[move][0], 0), size - 1)
             col = min(max(state % size + MOVES[move][1], 0), size - 1)
@@ -69,7 +70,7 @@ class WindyGrid(gym.Env):
 
         self.next_state = np.array(
             [
-                [[clipped_move(s, m) for m in (a, *DEFLECTIONS[a])] for a in range(len(MOVES))]
+                [[clipped_move(s, m) for m in (*DEFLECTIONS[a], a)] for a in range(len(MOVES))]
                 for s in range(num_states)
             ]
         )
@@ -78,7 +79,9 @@ class WindyGrid(gym.Env):
         self.reward = np.full(num_states, step_reward)  # reward for *entering* a state
         self.reward[self.goal_state] = goal_reward
         self.reward[list(self.lava_states)] = lava_reward
-        self.outcome_probs = (1.0 - wind_prob, wind_prob / 2, wind_prob / 2)
+        self.outcome_probs = (wind_prob / 2, wind_prob / 2, 1.0 - wind_prob)
+        # A uniform draw u picks outcome k = the number of thresholds below u.
+        self.wind_thresholds = [wind_prob / 2, wind_prob]
         # Python-level copies of the tables: indexing lists is faster than NumPy for one env.
         self._next, self._reward = self.next_state.tolist(), self.reward.tolist()
         self._terminal = self.terminal.tolist()
@@ -101,14 +104,22 @@ class WindyGrid(gym.Env):
             for s in range(num_states)
         }
         self.state = self.start_state
+        self._uniforms = []  # wind draws taken from np_random in blocks, consumed in order
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        if seed is not None:
+            self._uniforms = []  # a new seed starts a new stream
         self.state = self.start_state
         return self.state, {"is_success": False}
 
     def step(self, action):
-        self.state = self._next[self.state][action][wind_outcome(self.np_random.random(), self)]
+        if not self._uniforms:
+            # One NumPy call per step would cost half of the step; the block holds the same
+            # numbers, in the same order, as one draw at a time.
+            self._uniforms = self.np_random.random(1024).tolist()[::-1]
+        outcome = bisect.bisect_left(self.wind_thresholds, self._uniforms.pop())
+        self.state = self._next[self.state][action][outcome]
         terminated = self._terminal[self.state]
         info = {"is_success": self.state == self.goal_state}
         return self.state, self._reward[self.state], terminated, False, info
@@ -129,11 +140,6 @@ class WindyGrid(gym.Env):
         image = colours.reshape(self.size, self.size, 3).repeat(cell, 0).repeat(cell, 1)
         image[::cell], image[:, ::cell] = 120, 120  # grid lines
         return image
-
-
-def wind_outcome(u: float | np.ndarray, grid: WindyGrid):
-    """Map uniform draws to outcome 0 (intended move), 1 or 2 (the two deflections)."""
-    return (u < grid.wind_prob) * 1 + (u < grid.wind_prob / 2)
 
 
 def grid_text(grid: WindyGrid, marks: dict[int, str]) -> str:
@@ -170,6 +176,7 @@ class WindyGridVectorEnv(VectorEnv):
         self.elapsed = np.zeros(num_envs, dtype=np.int64)
         self.prev_done = np.zeros(num_envs, dtype=bool)
         self._every_env = np.ones(num_envs, dtype=bool)  # every grid reports is_success
+        self._wind_thresholds = np.array(self.grid.wind_thresholds)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -179,13 +186,14 @@ class WindyGridVectorEnv(VectorEnv):
         return self.state.copy(), {}
 
     def step(self, actions):
-        outcome = wind_outcome(self.np_random.random(self.num_envs), self.grid)
+        # searchsorted (side="left") counts the thresholds below each draw, as bisect_left does
+        outcome = self._wind_thresholds.searchsorted(self.np_random.random(self.num_envs))
         self.state = self.grid.next_state[self.state, actions, outcome]
         self.elapsed += 1
         reward = self.grid.reward[self.state]
         terminated = self.grid.terminal[self.state]
         restarting = self.prev_done
-        if restarting.any():  # grids whose episode ended on the last step restart instead
+        if np.count_nonzero(restarting):  # grids whose episode ended last step restart instead
             self.state[restarting] = self.grid.start_state
             self.elapsed[restarting] = 0
             reward[restarting] = 0.0

@@ -211,7 +211,7 @@ def test_vector_env_matches_single_env_under_one_seed():
             assert (vector_obs[0], reward[0], terminated[0], truncated[0]) == (0, 0.0, False, False)
             single_obs, _ = single.reset()
             # the vector env drew a wind sample for the ignored action; keep the streams aligned
-            single.unwrapped.np_random.random()
+            single.unwrapped._uniforms.pop()
         else:
             single_obs, single_reward, single_term, single_trunc, _ = single.step(action)
             assert (vector_obs[0], reward[0], terminated[0], truncated[0]) == (

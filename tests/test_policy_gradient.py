@@ -122,23 +122,49 @@ def test_discrete_observations_are_one_hot_and_box_ones_are_vectors(module):
     assert probs.shape == (1, 2) and torch.allclose(probs.sum(-1), torch.ones(1))
 
 
+class FixedPolicy(torch.nn.Module):
+    """Stands in for an Agent: the same action probabilities in every state."""
+
+    def __init__(self, probs):
+        super().__init__()
+        self.probs = torch.tensor(probs)
+
+    def action_probs(self, obs):
+        return self.probs.expand(len(obs), -1)
+
+
 @pytest.mark.parametrize("module", SCRIPTS)
-def test_rollout_policy_table_equals_the_network(module):
+@pytest.mark.parametrize("obs_space", [gym.spaces.Discrete(100), gym.spaces.Box(-1, 1, (3,))])
+def test_rollout_policy_samples_the_network_probabilities(module, obs_space):
+    probs = [0.1, 0.2, 0.0, 0.3, 0.4]
+    sample = module.rollout_policy(FixedPolicy(probs), obs_space, torch.device("cpu"))
+    greedy = module.rollout_policy(FixedPolicy(probs), obs_space, torch.device("cpu"), greedy=True)
+    obs = np.zeros(20_000, dtype=np.int64) if obs_space.shape == () else np.zeros((20_000, 3))
+    actions = sample(obs, np.random.default_rng(0))
+    frequencies = np.bincount(actions, minlength=5) / len(actions)
+    assert np.abs(frequencies - probs).max() < 4 * np.sqrt(0.25 / len(actions))
+    assert frequencies[2] == 0  # a zero-probability action is never drawn
+    assert (greedy(obs[:10], None) == 4).all()
+
+
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_rollout_policy_table_follows_the_network(module):
+    torch.manual_seed(0)
     agent = module.Agent(gym.spaces.Discrete(100), 4, 32)
-    table_policy = module.rollout_policy(agent, gym.spaces.Discrete(100), torch.device("cpu"))
-    obs = np.array([3, 97, 3, 50])
-    expected = agent.action_probs(torch.as_tensor(obs)).detach().numpy()
-    np.testing.assert_allclose(table_policy(obs), expected, rtol=1e-6)
+    greedy = module.rollout_policy(agent, gym.spaces.Discrete(100), torch.device("cpu"), True)
+    expected = agent.action_probs(torch.arange(100)).argmax(-1).numpy()
+    np.testing.assert_array_equal(greedy(np.arange(100), None), expected)
 
 
 @pytest.mark.parametrize("num_envs", [1, 3, 10, 16])
 def test_collect_runs_exactly_the_asked_whole_episodes(num_envs):
     vector_env = envs.make("WindyGrid-v0", num_envs=num_envs)
     vector_env.reset(seed=0)
-    uniform = np.full((100, 4), 0.25)
     rng = np.random.default_rng(0)
     for _ in range(3):  # several batches in a row: each starts from fresh resets
-        batch = reinforce.collect_episodes(vector_env, lambda obs: uniform[obs], 10, rng)
+        batch = reinforce.collect_episodes(
+            vector_env, lambda obs, rng: rng.integers(4, size=len(obs)), 10, rng
+        )
         valid, dones = batch["valid"], batch["dones"]
         assert len(batch["episode_returns"]) == 10 and dones.sum() == 10
         assert batch["episode_lengths"].sum() == valid.sum()
@@ -171,19 +197,6 @@ def test_collect_on_builtin_vector_envs(env_id):
     if env_id == "CartPole-v1":  # +1 a step: returns equal lengths
         np.testing.assert_array_equal(batch["episode_returns"], batch["episode_lengths"])
     assert batch["obs"].shape[1:] == (4, vector_env.single_observation_space.shape[0])
-
-
-def test_sampling_follows_the_probabilities_and_greedy_takes_the_mode():
-    vector_env = envs.make("WindyGrid-v0", num_envs=10)
-    vector_env.reset(seed=0)
-    probs = np.array([0.1, 0.2, 0.3, 0.4], dtype=np.float32)
-    table = np.tile(probs, (100, 1))
-    batch = reinforce.collect_episodes(vector_env, lambda o: table[o], 20, np.random.default_rng(1))
-    actions = batch["actions"][batch["valid"]]
-    frequencies = np.bincount(actions, minlength=4) / len(actions)
-    assert np.abs(frequencies - probs).max() < 4 * np.sqrt(0.25 / len(actions))
-    greedy = reinforce.collect_episodes(vector_env, lambda o: table[o], 10, None, greedy=True)
-    assert (greedy["actions"][greedy["valid"]] == 3).all()
 
 
 @pytest.fixture(scope="module", params=["reinforce", "a2c"])
