@@ -153,6 +153,15 @@ def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device, gre
     return lambda obs, rng: choose(lookup_table(obs), rng)
 
 
+def sampling_rng(seed: int) -> np.random.Generator:
+    """The policy's own random stream: a child of `seed`, independent of the envs' streams.
+
+    Seeded with the same number, NumPy generators draw the same numbers as the env's
+    `np_random`: every action would be correlated with the wind it meets.
+    """
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+
+
 def collect_episodes(vector_env, policy, num_episodes: int, rng):
     """Run exactly `num_episodes` whole episodes from a reset with `policy(obs, rng)`.
 
@@ -236,7 +245,7 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    rng = np.random.default_rng(args.seed)
+    rng = sampling_rng(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     vector_env = make_envs(args.env_id, args.num_envs)
     eval_env = make_envs(args.env_id, args.num_envs)

@@ -122,6 +122,19 @@ def test_discrete_observations_are_one_hot_and_box_ones_are_vectors(module):
     assert probs.shape == (1, 2) and torch.allclose(probs.sum(-1), torch.ones(1))
 
 
+@pytest.mark.parametrize("module", SCRIPTS)
+def test_the_policy_stream_is_not_the_env_stream(module):
+    # Regression: seeded alike, the two NumPy generators drew identical numbers, which tied
+    # every sampled action to the wind it met and left the greedy policies near lava.
+    env = envs.make("WindyGrid-v0", num_envs=4)
+    env.reset(seed=3)
+    wind = env.np_random.random(1000)
+    policy = module.sampling_rng(3).random(1000)
+    assert abs(np.corrcoef(wind, policy)[0, 1]) < 0.15
+    np.testing.assert_array_equal(policy, module.sampling_rng(3).random(1000))  # reproducible
+    assert not np.array_equal(policy, module.sampling_rng(4).random(1000))
+
+
 class FixedPolicy(torch.nn.Module):
     """Stands in for an Agent: the same action probabilities in every state."""
 
