@@ -52,7 +52,7 @@ class Args:
     max_grad_norm: float = 10.0
     """the maximum norm for the gradient clipping"""
     normalize_returns: bool = True
-    """normalise the batch of returns-to-go (without it REINFORCE fails on WindyGrid)"""
+    """normalise the batch of returns-to-go (the study found REINFORCE fails without it)"""
     eval_episodes: int = 200
     """number of greedy evaluation episodes after training"""
     eval_interval: int = 0
