@@ -1,0 +1,680 @@
+"""Evaluate a pretrained Decision Transformer on logged D4RL Hopper data, then in MuJoCo.
+
+A Decision Transformer (Chen et al. 2021) is a causal GPT-2 over (return-to-go, state, action)
+tokens of the last K timesteps: it predicts the action that should follow a state given the
+return still wanted. This script loads the Hugging Face checkpoint
+`edbeeching/decision-transformer-gym-hopper-medium` and the D4RL hopper-medium-v2 trajectories
+(or local stand-ins), replays recorded trajectories open loop (predicted against recorded
+actions), and with `--closed-loop` rolls the model out in Gymnasium's Hopper-v5, conditioned on
+one or several target returns, reporting the D4RL normalised score with IQM and a bootstrap
+interval.
+"""
+
+import os
+import pickle
+import random
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import huggingface_hub
+import numpy as np
+import scipy.stats
+import torch
+import torch.nn.functional as F
+import transformers
+import tyro
+from huggingface_hub import constants as hub_constants
+from matplotlib.figure import Figure
+from torch.utils.tensorboard import SummaryWriter
+from transformers import DecisionTransformerModel
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the run folder name)"""
+    seed: int = 1
+    """seed of random, numpy, torch, the bootstrap and the closed-loop episodes (seed + i)"""
+    torch_deterministic: bool = True
+    """sets `torch.backends.cudnn.deterministic`"""
+    cuda: bool = True
+    """run the model on the GPU when one is available"""
+    env_id: str = "Hopper-v5"
+    """Gymnasium Hopper version for the closed loop (the D4RL hopper normalisation applies)"""
+    model: str = "edbeeching/decision-transformer-gym-hopper-medium"
+    """Hub id of the checkpoint, or a local folder written by `save_pretrained`"""
+    dataset: str = "data/hopper-medium-v2.pkl"
+    """file in `--dataset-repo` on the Hub, or a local D4RL-format pickle of trajectory dicts"""
+    dataset_repo: str = "edbeeching/decision_transformer_gym_replay"
+    """Hub dataset repository that holds `--dataset`"""
+    cache_dir: str | None = None
+    """Hugging Face cache folder (default: the Hub's own); with HF_HUB_OFFLINE=1 only it is read"""
+    context: int = 20
+    """context length K: timesteps the model sees (the checkpoint was trained with 20)"""
+    return_scale: float = 1000.0
+    """returns-to-go are divided by this before they enter the model"""
+    horizon: int = 120
+    """open loop: compare predicted and recorded actions over the first this many steps"""
+    low_min_length: int = 150
+    """open loop: the low trajectory is the lowest-return one longer than this many steps"""
+    all_trajectories: bool = False
+    """open loop also over every trajectory of the dataset (mean and bootstrap interval)"""
+    closed_loop: bool = False
+    """roll the model out in `--env-id` for `--episodes` episodes per target return"""
+    episodes: int = 10
+    """closed loop: episodes per target return, run in parallel in a vector env"""
+    target_return: tuple[float, ...] = (3600.0,)
+    """closed loop: return(s) to condition on; several values sweep them"""
+    max_episode_steps: int = 1000
+    """closed loop: time limit of an episode"""
+    runs_dir: str = "runs"
+    """folder that holds the run folders"""
+
+
+# D4RL reference returns for hopper (random and expert policies): the normalised score is
+# 100 * (R - random) / (expert - random).
+D4RL_HOPPER_RANDOM = -20.272305
+D4RL_HOPPER_EXPERT = 3234.3
+# Windows per forward pass: enough to fill the matrix kernels, small enough for any memory.
+WINDOW_BATCH = 256
+BOOTSTRAP_SAMPLES = 5000
+# The joint whose predicted and recorded torque are plotted (Hopper: 0 thigh, 1 leg, 2 foot).
+PLOT_JOINT = 0
+
+
+def normalized_score(episode_return):
+    """D4RL normalised score of a hopper return: 0 random policy, 100 expert."""
+    return 100.0 * (episode_return - D4RL_HOPPER_RANDOM) / (D4RL_HOPPER_EXPERT - D4RL_HOPPER_RANDOM)
+
+
+def is_local_path(name):
+    """Whether a --model/--dataset value names a local path rather than something on the Hub."""
+    return os.path.exists(name) or name.startswith(("/", ".", "~"))
+
+
+def describe(error):
+    """An exception as one line: its type and the first line of its message."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
+def hub_unreachable(repo_id, filename, repo_type):
+    """None when the Hub answers for this file, else why not.
+
+    One quick request: hf_hub_download and from_pretrained retry an unreachable Hub with backoff
+    for about 20 s per file before falling back to the cache.
+    """
+    if hub_constants.HF_HUB_OFFLINE:
+        return "HF_HUB_OFFLINE is set"
+    url = huggingface_hub.hf_hub_url(repo_id, filename, repo_type=repo_type)
+    try:
+        huggingface_hub.get_hf_file_metadata(url, timeout=hub_constants.HF_HUB_ETAG_TIMEOUT)
+    except Exception as e:  # any failure (network, 404, auth) means: try the cache only
+        return describe(e)
+    return None
+
+
+def cache_name(cache_dir):
+    return cache_dir or hub_constants.HF_HUB_CACHE
+
+
+def load_model(name, cache_dir=None):
+    """DecisionTransformerModel from a local folder or a Hub id (cached); one-line SystemExit."""
+    hint = "pass local paths: --model FOLDER (written by save_pretrained) --dataset FILE.pkl"
+    local = is_local_path(name)
+    if local:
+        path, kwargs = os.path.expanduser(name), {}
+        if not os.path.isdir(path):
+            raise SystemExit(f"error: model folder not found: {name}; {hint}")
+    else:
+        reason = hub_unreachable(name, "config.json", "model")
+        path, kwargs = name, {"cache_dir": cache_dir, "local_files_only": reason is not None}
+    try:
+        model, info = DecisionTransformerModel.from_pretrained(
+            path, output_loading_info=True, **kwargs
+        )
+    except Exception as e:
+        if local:
+            raise SystemExit(
+                f"error: could not load a DecisionTransformerModel from {name}: {describe(e)}"
+            ) from None
+        raise SystemExit(
+            f"error: could not load model '{name}' from the Hugging Face Hub "
+            f"({reason or describe(e)}) nor from the cache {cache_name(cache_dir)}; {hint}"
+        ) from None
+    # Another architecture's checkpoint loads too, its missing weights left random: refuse it.
+    if info["missing_keys"]:
+        missing = sorted(info["missing_keys"])
+        raise SystemExit(
+            f"error: {name} is not a DecisionTransformerModel checkpoint: {len(missing)} "
+            f"weights missing ({', '.join(missing[:3])}, ...)"
+        )
+    return model
+
+
+def load_dataset(name, repo_id, cache_dir=None):
+    """List of trajectory dicts from a local pickle or a Hub dataset file; one-line SystemExit."""
+    if is_local_path(name):
+        path = os.path.expanduser(name)
+        if not os.path.isfile(path):
+            raise SystemExit(f"error: dataset file not found: {name}; pass --dataset FILE.pkl")
+    else:
+        reason = hub_unreachable(repo_id, name, "dataset")
+        try:
+            path = huggingface_hub.hf_hub_download(
+                repo_id=repo_id,
+                filename=name,
+                repo_type="dataset",
+                cache_dir=cache_dir,
+                local_files_only=reason is not None,
+            )
+        except Exception as e:
+            why = reason or describe(e)
+            raise SystemExit(
+                f"error: could not fetch '{name}' from Hub dataset '{repo_id}' ({why}) nor from "
+                f"the cache {cache_name(cache_dir)}; pass a local D4RL-format pickle: "
+                "--dataset FILE.pkl (and --model FOLDER)"
+            ) from None
+    try:
+        with open(path, "rb") as f:
+            trajectories = pickle.load(f)
+    except Exception as e:
+        raise SystemExit(f"error: could not read the pickle {path}: {describe(e)}") from None
+    if not isinstance(trajectories, list) or not trajectories:
+        raise SystemExit(f"error: {path} does not hold a non-empty list of trajectory dicts")
+    return trajectories
+
+
+def check_dataset(trajectories, state_dim, act_dim):
+    """SystemExit unless every trajectory has observations (T, state_dim), actions (T, act_dim)
+    and rewards (T,) as the model expects."""
+    for i, traj in enumerate(trajectories):
+        if not isinstance(traj, dict) or not {"observations", "actions", "rewards"} <= traj.keys():
+            raise SystemExit(
+                f"error: trajectory {i} is not a dict with observations, actions and rewards"
+            )
+        obs, act = np.asarray(traj["observations"]), np.asarray(traj["actions"])
+        length = np.asarray(traj["rewards"]).size
+        if length == 0 or obs.shape != (length, state_dim) or act.shape != (length, act_dim):
+            raise SystemExit(
+                f"error: trajectory {i} has observations {obs.shape}, actions {act.shape} and "
+                f"{length} rewards; the model expects ({length}, {state_dim}) states and "
+                f"({length}, {act_dim}) actions: dataset and checkpoint do not match"
+            )
+
+
+def dataset_summary(trajectories):
+    """Counts, returns and lengths of the trajectories, as printed and logged."""
+    returns = np.array([np.sum(t["rewards"]) for t in trajectories], dtype=np.float64)
+    lengths = np.array([np.asarray(t["rewards"]).size for t in trajectories])
+    return {
+        "trajectories": len(trajectories),
+        "transitions": int(lengths.sum()),
+        "return_mean": float(returns.mean()),
+        "return_max": float(returns.max()),
+        "length_mean": float(lengths.mean()),
+        "length_max": int(lengths.max()),
+    }
+
+
+def state_stats(trajectories):
+    """Mean and std (+1e-6) of the states over all transitions, as the checkpoint was trained."""
+    states = np.concatenate([np.asarray(t["observations"], dtype=np.float64) for t in trajectories])
+    return states.mean(0).astype(np.float32), (states.std(0) + 1e-6).astype(np.float32)
+
+
+def returns_to_go(rewards):
+    """Undiscounted sum of the rewards from each step to the end of the trajectory."""
+    return np.cumsum(np.asarray(rewards, dtype=np.float64).reshape(-1)[::-1])[::-1]
+
+
+def select_trajectories(returns, lengths, low_min_length):
+    """Indices of the highest-return trajectory and of the lowest-return one among those longer
+    than low_min_length steps (the reference protocol)."""
+    returns, lengths = np.asarray(returns), np.asarray(lengths)
+    long_enough = np.flatnonzero(lengths > low_min_length)
+    if long_enough.size == 0:
+        raise SystemExit(
+            f"error: no trajectory is longer than --low-min-length {low_min_length} steps "
+            f"(longest: {lengths.max()})"
+        )
+    return int(np.argmax(returns)), int(long_enough[np.argmin(returns[long_enough])])
+
+
+def trajectory_inputs(traj, state_mean, state_std, return_scale, horizon, max_ep_len):
+    """Model inputs of a recorded trajectory's first `horizon` steps: normalised states,
+    recorded actions, scaled returns-to-go (of the whole trajectory) and absolute timesteps."""
+    steps = min(np.asarray(traj["rewards"]).size, horizon)
+    obs = np.asarray(traj["observations"], dtype=np.float32)[:steps]
+    return (
+        (obs - state_mean) / state_std,
+        np.asarray(traj["actions"], dtype=np.float32)[:steps],
+        (returns_to_go(traj["rewards"])[:steps] / return_scale).astype(np.float32),
+        np.minimum(np.arange(steps), max_ep_len - 1),
+    )
+
+
+@torch.inference_mode()
+def predict_actions(model, states, actions, rtg, timesteps, last_only=True):
+    """Action predictions of `model` for unpadded contexts: states (B, L, state_dim), actions
+    (B, L, act_dim), rtg (B, L), timesteps (B, L). Returns (B, act_dim) for the last step, or
+    (B, L, act_dim) for every step when not last_only.
+
+    The same computation as `model(...).action_preds` (a test holds them equal to 1e-5), pruned
+    to what is read: the last action token is dropped (causal attention: nothing attends to it),
+    no padding mask is built, and with last_only the final layer runs for the final state token
+    alone. It walks transformers' DecisionTransformerGPT2Model blocks (ln_1, attn, ln_2, mlp,
+    ln_f) as the pinned transformers version defines them.
+    """
+    batch, length = states.shape[:2]
+    hidden = model.hidden_size
+    time_emb = model.embed_timestep(timesteps)
+    tokens = torch.stack(
+        (
+            model.embed_return(rtg.unsqueeze(-1)) + time_emb,
+            model.embed_state(states) + time_emb,
+            model.embed_action(actions) + time_emb,
+        ),
+        dim=2,
+    ).reshape(batch, 3 * length, hidden)
+    # The model hands the encoder position ids of zeros: every token gets position embedding 0.
+    x = model.embed_ln(tokens)[:, :-1] + model.encoder.wpe.weight[0]
+    blocks = model.encoder.h
+    for i, block in enumerate(blocks):
+        attn = block.attn
+        q, k, v = attn.c_attn(block.ln_1(x)).split(hidden, dim=2)
+        last_query = last_only and i == len(blocks) - 1
+        if last_query:
+            q, x = q[:, -1:], x[:, -1:]
+        q, k, v = (
+            z.unflatten(-1, (attn.num_heads, attn.head_dim)).transpose(1, 2) for z in (q, k, v)
+        )
+        out = F.scaled_dot_product_attention(q, k, v, is_causal=not last_query, scale=attn.scaling)
+        x = x + attn.c_proj(out.transpose(1, 2).flatten(2))
+        x = x + block.mlp(block.ln_2(x))
+    # Tokens run (R_0, s_0, a_0, R_1, s_1, ...): actions are read off the state tokens.
+    return model.predict_action(model.encoder.ln_f(x[:, -1] if last_only else x[:, 1::3]))
+
+
+@torch.inference_mode()
+def padded_window_action(model, states, actions, rtg, timesteps, context):
+    """Action for the last step of a history (T, ...), one `model(...)` call as in the Hugging
+    Face example: the last `context` steps, left-padded with zeros under attention mask 0."""
+    steps = min(len(states), context)
+    pad = context - steps
+
+    def window(x):
+        x = x[-steps:]
+        return torch.cat([x.new_zeros((pad, *x.shape[1:])), x])[None]
+
+    mask = torch.cat([torch.zeros(pad), torch.ones(steps)]).long()[None].to(states.device)
+    out = model(
+        states=window(states),
+        actions=window(actions),
+        returns_to_go=window(rtg).unsqueeze(-1),
+        timesteps=window(timesteps),
+        attention_mask=mask,
+    )
+    return out.action_preds[0, -1]
+
+
+def predict_actions_loop(model, states, actions, rtg, timesteps, context):
+    """Open loop one forward per step: the reference the batched open loop must equal."""
+    return torch.stack(
+        [
+            padded_window_action(
+                model, states[: t + 1], actions[: t + 1], rtg[: t + 1], timesteps[: t + 1], context
+            )
+            for t in range(len(states))
+        ]
+    )
+
+
+def open_loop_predict(model, inputs, context):
+    """Predicted action at every step of each trajectory in `inputs` (tuples from
+    trajectory_inputs), each step seeing the recorded last `context` steps, many windows per
+    forward pass. Returns one (steps, act_dim) array per trajectory."""
+    lengths = [len(x[0]) for x in inputs]
+    offsets = np.cumsum([0, *lengths[:-1]])
+    flat = [torch.as_tensor(np.concatenate(parts)) for parts in zip(*inputs, strict=True)]
+    preds = np.zeros((sum(lengths), model.config.act_dim), dtype=np.float32)
+
+    def run(index, last_only):
+        for chunk in np.array_split(index, -(-len(index) // WINDOW_BATCH)):
+            window = [x[torch.as_tensor(chunk)].to(model.device) for x in flat]
+            out = predict_actions(model, *window, last_only=last_only).cpu().numpy()
+            preds[chunk[:, -1] if last_only else chunk] = out
+
+    # Steps before K share window start 0, and with causal attention one pass over a
+    # trajectory's first K steps predicts each of them from exactly its own history: equal to
+    # the left-padded windows with attention mask 0 of one-window-at-a-time evaluation.
+    for steps in sorted({min(n, context) for n in lengths}):
+        starts = offsets[[min(n, context) == steps for n in lengths]]
+        run(starts[:, None] + np.arange(steps), last_only=False)
+    # Every later step t sees the full window t-K+1..t.
+    ends = np.concatenate(
+        [o + np.arange(context, n) for o, n in zip(offsets, lengths, strict=True)]
+    )
+    if ends.size:
+        run(ends[:, None] + np.arange(1 - context, 1), last_only=True)
+    return np.split(preds, offsets[1:])
+
+
+def action_metrics(pred, recorded):
+    """Mean absolute error over steps and joints, and the Pearson correlation per joint (nan
+    where a joint's actions are constant)."""
+    mae = float(np.abs(pred - recorded).mean())
+    p, r = pred - pred.mean(0), recorded - recorded.mean(0)
+    denom = np.sqrt((p**2).sum(0) * (r**2).sum(0))
+    corr = np.full(pred.shape[1], np.nan)
+    np.divide((p * r).sum(0), denom, out=corr, where=denom > 0)
+    return mae, corr
+
+
+def iqm(x, axis=-1):
+    """Interquartile mean: the mean of the middle 50% (rliable's definition)."""
+    return scipy.stats.trim_mean(x, 0.25, axis=axis)
+
+
+def bootstrap_ci(x, statistic, rng, confidence=0.95):
+    """Percentile bootstrap interval of statistic(x, axis) over resampled x."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return float("nan"), float("nan")
+    stats = np.concatenate(
+        [
+            statistic(x[rng.integers(0, len(x), (500, len(x)))], axis=1)
+            for _ in range(BOOTSTRAP_SAMPLES // 500)
+        ]
+    )
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(stats, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def make_envs(env_id, episodes, max_episode_steps, **env_kwargs):
+    """A vector env with one sub-env per closed-loop episode, stepped in this process."""
+    return gym.make_vec(
+        env_id,
+        num_envs=episodes,
+        vectorization_mode="sync",
+        max_episode_steps=max_episode_steps,
+        **env_kwargs,
+    )
+
+
+def rollout(
+    model, envs, target_return, state_mean, state_std, return_scale, context, seed, max_steps
+):
+    """One episode per sub-env of `envs` (episode i seeded seed + i), conditioned on
+    target_return, one batched forward per step over the episodes still running.
+
+    Returns per-episode `returns`, `lengths`, and the `rewards` (episodes, max_steps) and scaled
+    returns-to-go `rtg` (episodes, max_steps + 1) the model was given.
+    """
+    n, max_ep_len = envs.num_envs, model.config.max_ep_len
+    state_dim, act_dim = model.config.state_dim, model.config.act_dim
+    states = np.zeros((n, max_steps + 1, state_dim), dtype=np.float32)
+    # The current step's action slot is still zero when the window is read, as in the Hugging
+    # Face example; causal attention keeps it out of the prediction anyway.
+    actions = np.zeros((n, max_steps, act_dim), dtype=np.float32)
+    rtg = np.zeros((n, max_steps + 1), dtype=np.float32)
+    rewards = np.zeros((n, max_steps), dtype=np.float64)
+    lengths = np.full(n, max_steps)
+    running = np.ones(n, dtype=bool)
+    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
+    states[:, 0] = (obs - state_mean) / state_std
+    rtg[:, 0] = target_return / return_scale
+    for t in range(max_steps):
+        idx = np.flatnonzero(running)
+        lo = max(0, t + 1 - context)
+        steps = torch.arange(lo, t + 1).clamp(max=max_ep_len - 1).expand(len(idx), -1)
+        window = [torch.from_numpy(x[idx, lo : t + 1]) for x in (states, actions, rtg)]
+        # Episodes advance in lockstep, so all contexts have the same length: no padding needed
+        # while fewer than K steps exist (the same result as left padding with mask 0).
+        act = predict_actions(model, *[w.to(model.device) for w in window], steps.to(model.device))
+        actions[idx, t] = act.cpu().numpy()
+        # Finished episodes keep zero actions: the vector env spends their next step on the
+        # autoreset, and nothing after it is recorded.
+        obs, reward, terminated, truncated, _ = envs.step(actions[:, t])
+        rewards[idx, t] = reward[idx]
+        rtg[idx, t + 1] = rtg[idx, t] - reward[idx] / return_scale
+        states[idx, t + 1] = (obs[idx] - state_mean) / state_std
+        done = running & (terminated | truncated)
+        lengths[done] = t + 1
+        running &= ~done
+        if not running.any():
+            break
+    return {"returns": rewards.sum(1), "lengths": lengths, "rewards": rewards, "rtg": rtg}
+
+
+def plot_open_loop(pred, recorded, joint, title, path):
+    """Predicted against recorded torque of one joint; saved as PNG, returned for TensorBoard."""
+    fig = Figure(figsize=(8, 3.5), dpi=100)
+    ax = fig.add_subplot()
+    ax.plot(recorded[:, joint], label="recorded", color="black", linewidth=1.5)
+    ax.plot(pred[:, joint], label="predicted (open loop)", color="tab:orange", linewidth=1.2)
+    ax.set(xlabel="step", ylabel=f"torque, joint {joint}", title=title, ylim=(-1.1, 1.1))
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path)
+    return fig
+
+
+def plot_returns(dataset_returns, marks, path):
+    """Histogram of the dataset's trajectory returns, with labelled vertical marks."""
+    fig = Figure(figsize=(7, 3.5), dpi=100)
+    ax = fig.add_subplot()
+    ax.hist(dataset_returns, bins=40, color="tab:blue", alpha=0.8)
+    for k, (label, value) in enumerate(marks.items()):
+        ax.axvline(
+            value, color=f"C{k + 1}", linestyle="--", linewidth=1.2, label=f"{label}: {value:.0f}"
+        )
+    title = f"dataset returns ({len(dataset_returns)} trajectories)"
+    ax.set(xlabel="trajectory return", ylabel="trajectories", title=title)
+    if marks:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    return fig
+
+
+def fmt(x):
+    """A printed value: integers as they are, floats with 4 decimals."""
+    return str(x) if isinstance(x, int | np.integer) else f"{float(x):.4f}"
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if not args.env_id.startswith("Hopper-"):
+        raise SystemExit(f"error: --env-id must be a Hopper version, got {args.env_id}")
+    for flag, value in [
+        ("context", args.context),
+        ("horizon", args.horizon),
+        ("episodes", args.episodes),
+        ("max-episode-steps", args.max_episode_steps),
+    ]:
+        if value < 1:
+            raise SystemExit(f"error: --{flag} must be at least 1, got {value}")
+    if args.return_scale <= 0:
+        raise SystemExit(f"error: --return-scale must be positive, got {args.return_scale}")
+    if not args.target_return:
+        raise SystemExit("error: --target-return needs at least one value")
+
+    # The checkpoint's GPT-2 config carries bos/eos token ids outside its 1-word vocabulary,
+    # which transformers warns about; its weight-loading bar would clutter stderr too.
+    transformers.logging.set_verbosity_error()
+    transformers.logging.disable_progress_bar()
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    model = load_model(args.model, args.cache_dir).to(device).eval()
+    cfg = model.config
+    trajectories = load_dataset(args.dataset, args.dataset_repo, args.cache_dir)
+    check_dataset(trajectories, cfg.state_dim, cfg.act_dim)
+    # Part of loading: the first forward pays one-off allocations and kernel set-up.
+    predict_actions(
+        model,
+        torch.zeros(WINDOW_BATCH, args.context, cfg.state_dim, device=device),
+        torch.zeros(WINDOW_BATCH, args.context, cfg.act_dim, device=device),
+        torch.zeros(WINDOW_BATCH, args.context, device=device),
+        torch.zeros(WINDOW_BATCH, args.context, dtype=torch.long, device=device),
+    )
+    print(
+        f"model {args.model}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
+        f"state_dim {cfg.state_dim}, act_dim {cfg.act_dim}, max_ep_len {cfg.max_ep_len}, "
+        f"context {args.context}, device {device}"
+    )
+
+    unix_time = int(time.time())
+    while True:  # never reuse another run's folder
+        run_dir = os.path.join(
+            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}"
+        )
+        try:
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            unix_time += 1
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+
+    stats = dataset_summary(trajectories)
+    print(f"dataset {args.dataset}: " + " ".join(f"{k}={fmt(v)}" for k, v in stats.items()))
+    writer.add_text(
+        "dataset",
+        "|statistic|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in stats.items()),
+    )
+    for key, value in stats.items():
+        writer.add_scalar(f"dataset/{key}", value, 0)
+    state_mean, state_std = state_stats(trajectories)
+    returns = np.array([np.sum(t["rewards"]) for t in trajectories])
+    lengths = np.array([np.asarray(t["rewards"]).size for t in trajectories])
+    best, low = select_trajectories(returns, lengths, args.low_min_length)
+
+    def inputs_of(i):
+        return trajectory_inputs(
+            trajectories[i], state_mean, state_std, args.return_scale, args.horizon, cfg.max_ep_len
+        )
+
+    # Open loop, the reference protocol: the best and the low trajectory.
+    start = time.perf_counter()
+    protocol = [inputs_of(best), inputs_of(low)]
+    predicted = open_loop_predict(model, protocol, args.context)
+    metrics = [action_metrics(p, x[1]) for p, x in zip(predicted, protocol, strict=True)]
+    open_loop_seconds = time.perf_counter() - start
+    summary = {}
+    for name, i, x, (mae, corr) in zip(
+        ["best", "low"], [best, low], protocol, metrics, strict=True
+    ):
+        summary.update({f"{name}_return": returns[i], f"{name}_mae": mae})
+        summary[f"{name}_corr"] = np.nanmean(corr)
+        print(
+            f"open loop {name}: trajectory {i} (return {returns[i]:.1f}, length {lengths[i]}), "
+            f"{len(x[1])} steps: action MAE {mae:.3f}, correlation per joint "
+            f"{' / '.join(f'{c:.2f}' for c in corr)}, recorded action std {x[1].std():.3f}"
+        )
+        for key in ("return", "mae", "corr"):
+            writer.add_scalar(f"open_loop/{name}_{key}", summary[f"{name}_{key}"], 0)
+        for j, c in enumerate(corr):
+            writer.add_scalar(f"open_loop/{name}_corr_joint{j}", c, 0)
+    summary["open_loop_seconds"] = open_loop_seconds
+    print(f"open loop: {sum(len(x[0]) for x in protocol)} steps in {open_loop_seconds:.3f} s")
+    writer.add_scalar("open_loop/seconds", open_loop_seconds, 0)
+    fig = plot_open_loop(
+        predicted[0],
+        protocol[0][1],
+        PLOT_JOINT,
+        f"best trajectory (return {returns[best]:.0f}), open loop: MAE {metrics[0][0]:.3f}",
+        os.path.join(run_dir, f"open_loop_best_joint{PLOT_JOINT}.png"),
+    )
+    writer.add_figure("open_loop/best_trajectory", fig, 0)
+
+    rng = np.random.default_rng(args.seed)
+    if args.all_trajectories:
+        start = time.perf_counter()
+        everything = [inputs_of(i) for i in range(len(trajectories))]
+        predicted_all = open_loop_predict(model, everything, args.context)
+        per_traj = [action_metrics(p, x[1]) for p, x in zip(predicted_all, everything, strict=True)]
+        seconds = time.perf_counter() - start
+        maes = np.array([mae for mae, _ in per_traj])
+        # A trajectory's correlation: the mean over its joints that vary.
+        corrs = np.array([np.nanmean(c) for _, c in per_traj if np.isfinite(c).any()])
+        for name, values in (("mae", maes), ("corr", corrs)):
+            ci_low, ci_high = bootstrap_ci(values, np.mean, rng)
+            print(
+                f"open loop, all {len(values)} trajectories: {name} mean {values.mean():.3f} "
+                f"(95% bootstrap CI {ci_low:.3f} - {ci_high:.3f})"
+            )
+            writer.add_scalar(f"open_loop/all_{name}_mean", values.mean(), 0)
+            writer.add_scalar(f"open_loop/all_{name}_ci_low", ci_low, 0)
+            writer.add_scalar(f"open_loop/all_{name}_ci_high", ci_high, 0)
+        print(f"open loop, all: {sum(len(x[0]) for x in everything)} steps in {seconds:.2f} s")
+
+    marks = {"best": returns[best], "low": returns[low]}
+    if args.closed_loop:
+        envs = make_envs(args.env_id, args.episodes, args.max_episode_steps)
+        obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
+        if obs_shape != (cfg.state_dim,) or act_shape != (cfg.act_dim,):
+            raise SystemExit(
+                f"error: {args.env_id} has observations {obs_shape} and actions {act_shape}, "
+                f"the model expects ({cfg.state_dim},) and ({cfg.act_dim},)"
+            )
+        for k, target in enumerate(args.target_return):
+            start = time.perf_counter()
+            out = rollout(
+                model,
+                envs,
+                target,
+                state_mean,
+                state_std,
+                args.return_scale,
+                args.context,
+                args.seed,
+                args.max_episode_steps,
+            )
+            seconds = time.perf_counter() - start
+            ep_returns, ep_lengths = out["returns"], out["lengths"]
+            scores = normalized_score(ep_returns)
+            # The normalised score is affine in the return: one interval serves both.
+            ci_low, ci_high = bootstrap_ci(ep_returns, iqm, rng)
+            print(
+                f"closed loop, target {target:.0f}: return IQM {iqm(ep_returns):.1f} (95% "
+                f"bootstrap CI {ci_low:.1f} - {ci_high:.1f}), mean {ep_returns.mean():.1f}, "
+                f"min {ep_returns.min():.1f}, max {ep_returns.max():.1f}; normalised score IQM "
+                f"{iqm(scores):.1f} ({normalized_score(ci_low):.1f} - "
+                f"{normalized_score(ci_high):.1f}), mean {scores.mean():.1f}; mean length "
+                f"{ep_lengths.mean():.0f}; {args.episodes} episodes in {seconds:.2f} s"
+            )
+            writer.add_scalar("sweep/return_mean", ep_returns.mean(), int(target))
+            writer.add_scalar("sweep/return_iqm", iqm(ep_returns), int(target))
+            writer.add_scalar("sweep/normalized_score_iqm", iqm(scores), int(target))
+            marks[f"closed-loop mean, target {target:.0f}"] = ep_returns.mean()
+            if k == 0:
+                # eval/* holds the first target: one value per episode, step = episode index.
+                for i in range(args.episodes):
+                    writer.add_scalar("eval/episodic_return", ep_returns[i], i)
+                    writer.add_scalar("eval/normalized_score", scores[i], i)
+                    writer.add_scalar("eval/episodic_length", ep_lengths[i], i)
+                writer.add_scalar("eval/normalized_score_iqm", iqm(scores), 0)
+                writer.add_scalar("eval/normalized_score_ci_low", normalized_score(ci_low), 0)
+                writer.add_scalar("eval/normalized_score_ci_high", normalized_score(ci_high), 0)
+                writer.add_scalar("charts/SPS", int(ep_lengths.sum() / seconds), 0)
+                summary.update(
+                    eval_mean_return=ep_returns.mean(),
+                    eval_normalized_score=scores.mean(),
+                    closed_loop_seconds=seconds,
+                )
+        envs.close()
+
+    fig = plot_returns(returns, marks, os.path.join(run_dir, "dataset_returns.png"))
+    writer.add_figure("dataset/returns", fig, 0)
+    writer.close()
+    print("summary " + " ".join(f"{k}={v:.4f}" for k, v in summary.items()) + f" run_dir={run_dir}")

@@ -1,0 +1,383 @@
+import os
+import pickle
+import shutil
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from scripttools import assert_user_error, read_scalars, run_script
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
+from transformers.utils import logging as transformers_logging
+
+from decision_transformer_eval import (
+    action_metrics,
+    bootstrap_ci,
+    check_dataset,
+    dataset_summary,
+    iqm,
+    load_dataset,
+    load_model,
+    make_envs,
+    normalized_score,
+    open_loop_predict,
+    padded_window_action,
+    plot_open_loop,
+    plot_returns,
+    predict_actions,
+    predict_actions_loop,
+    returns_to_go,
+    rollout,
+    select_trajectories,
+    state_stats,
+    trajectory_inputs,
+)
+
+SCRIPT = "decision_transformer_eval.py"
+HUB_MODEL = "edbeeching/decision-transformer-gym-hopper-medium"
+HUB_DATASET = ("edbeeching/decision_transformer_gym_replay", "data/hopper-medium-v2.pkl")
+# Lengths of the test trajectories: three longer than the 150-step low-trajectory threshold,
+# one shorter than the context K = 20.
+LENGTHS = [200, 170, 160, 60, 12]
+
+
+def hopper_trajectories(lengths, seed=0):
+    """D4RL-format trajectories of seeded Hopper-v5 rollouts with random actions. Without the
+    unhealthy termination an episode lasts as long as asked."""
+    env = gym.make("Hopper-v5", terminate_when_unhealthy=False)
+    env.action_space.seed(seed)
+    trajectories = []
+    for i, length in enumerate(lengths):
+        obs, _ = env.reset(seed=seed + i)
+        rows = {"observations": [], "next_observations": [], "actions": [], "rewards": []}
+        for _ in range(length):
+            action = env.action_space.sample()
+            next_obs, reward, *_ = env.step(action)
+            for key, value in zip(rows, (obs, next_obs, action, reward), strict=True):
+                rows[key].append(value)
+            obs = next_obs
+        traj = {k: np.asarray(v, dtype=np.float32) for k, v in rows.items()}
+        traj["terminals"] = np.zeros(length, dtype=bool)
+        trajectories.append(traj)
+    env.close()
+    return trajectories
+
+
+@pytest.fixture(scope="module")
+def local(tmp_path_factory):
+    """A tiny DecisionTransformerModel folder and a small D4RL-format pickle."""
+    root = tmp_path_factory.mktemp("dt")
+    transformers_logging.set_verbosity_error()
+    torch.manual_seed(0)
+    config = DecisionTransformerConfig(
+        state_dim=11, act_dim=3, hidden_size=32, n_layer=2, n_head=2, max_ep_len=1000
+    )
+    DecisionTransformerModel(config).save_pretrained(root / "model")
+    trajectories = hopper_trajectories(LENGTHS)
+    with open(root / "hopper.pkl", "wb") as f:
+        pickle.dump(trajectories, f)
+    return {"root": root, "model": str(root / "model"), "dataset": str(root / "hopper.pkl")}
+
+
+@pytest.fixture(scope="module")
+def model(local):
+    # One thread: the tiny model gains nothing from two, and loses much when cores are shared.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield load_model(local["model"]).eval()
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def trajectories(local):
+    return load_dataset(local["dataset"], repo_id="unused")
+
+
+def test_dataset_statistics(trajectories):
+    summary = dataset_summary(trajectories)
+    returns = [t["rewards"].sum() for t in trajectories]
+    assert summary["trajectories"] == len(LENGTHS)
+    assert summary["transitions"] == sum(LENGTHS)
+    assert summary["length_mean"] == pytest.approx(np.mean(LENGTHS))
+    assert summary["length_max"] == max(LENGTHS)
+    assert summary["return_mean"] == pytest.approx(np.mean(returns), rel=1e-5)
+    assert summary["return_max"] == pytest.approx(np.max(returns), rel=1e-5)
+    mean, std = state_stats(trajectories)
+    states = np.concatenate([t["observations"] for t in trajectories]).astype(np.float64)
+    assert mean.shape == std.shape == (11,)
+    np.testing.assert_allclose(mean, states.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(std, states.std(0) + 1e-6, rtol=1e-5)
+
+
+def test_returns_to_go_and_normalisation(trajectories):
+    np.testing.assert_allclose(returns_to_go([1.0, 2.0, 3.0]), [6.0, 5.0, 3.0])
+    mean, std = state_stats(trajectories)
+    traj = trajectories[0]
+    states, actions, rtg, steps = trajectory_inputs(
+        traj, mean, std, return_scale=1000.0, horizon=120, max_ep_len=100
+    )
+    assert states.shape == (120, 11) and actions.shape == (120, 3) and rtg.shape == (120,)
+    np.testing.assert_allclose(states, (traj["observations"][:120] - mean) / std, rtol=1e-6)
+    np.testing.assert_array_equal(actions, traj["actions"][:120])
+    # Returns-to-go count the rewards to the end of the trajectory, past the horizon.
+    assert rtg[0] == pytest.approx(traj["rewards"].sum() / 1000.0, rel=1e-5)
+    assert rtg[119] == pytest.approx(traj["rewards"][119:].sum() / 1000.0, rel=1e-5)
+    # Timesteps are absolute episode steps, clipped to the model's max_ep_len - 1.
+    assert steps[0] == 0 and steps[50] == 50 and steps[119] == 99
+    short = trajectory_inputs(trajectories[-1], mean, std, 1000.0, 120, 1000)
+    assert len(short[0]) == LENGTHS[-1]
+
+
+def test_normalized_score():
+    assert normalized_score(-20.272305) == pytest.approx(0.0)
+    assert normalized_score(3234.3) == pytest.approx(100.0)
+    assert normalized_score(1607.0) == pytest.approx(100 * (1607 + 20.272305) / 3254.572305)
+
+
+def random_batch(model, batch, length, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cfg = model.config
+    return (
+        torch.randn(batch, length, cfg.state_dim, generator=g),
+        torch.rand(batch, length, cfg.act_dim, generator=g) * 2 - 1,
+        torch.rand(batch, length, generator=g) * 3,
+        torch.randint(0, cfg.max_ep_len, (batch, length), generator=g),
+    )
+
+
+@pytest.mark.parametrize("architecture", ["tiny", "checkpoint"])
+def test_pruned_forward_equals_model_forward(model, architecture):
+    if architecture == "checkpoint":
+        # edbeeching/decision-transformer-gym-hopper-medium's shape, random weights.
+        torch.manual_seed(1)
+        config = DecisionTransformerConfig(
+            state_dim=11, act_dim=3, hidden_size=128, n_layer=3, n_head=1, max_ep_len=1000
+        )
+        model = DecisionTransformerModel(config).eval()
+        assert sum(p.numel() for p in model.parameters()) == 858_767  # the SPEC's 0.86M
+    states, actions, rtg, steps = random_batch(model, batch=5, length=20)
+    with torch.no_grad():
+        reference = model(
+            states=states, actions=actions, returns_to_go=rtg.unsqueeze(-1), timesteps=steps
+        ).action_preds
+    every = predict_actions(model, states, actions, rtg, steps, last_only=False)
+    last = predict_actions(model, states, actions, rtg, steps)
+    assert every.shape == (5, 20, 3) and last.shape == (5, 3)
+    torch.testing.assert_close(every, reference, atol=1e-5, rtol=0)
+    torch.testing.assert_close(last, reference[:, -1], atol=1e-5, rtol=0)
+    one = predict_actions(model, states[:, :1], actions[:, :1], rtg[:, :1], steps[:, :1])
+    torch.testing.assert_close(one, reference[:, 0], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("context", [20, 5])
+def test_batched_open_loop_equals_one_window_at_a_time(model, trajectories, context):
+    mean, std = state_stats(trajectories)
+    # The 12-step trajectory is shorter than K = 20: every one of its windows is padded.
+    inputs = [trajectory_inputs(trajectories[i], mean, std, 1000.0, 50, 1000) for i in (0, 1, 4)]
+    batched = open_loop_predict(model, inputs, context)
+    assert [p.shape for p in batched] == [(50, 3), (50, 3), (12, 3)]
+    for pred, x in zip(batched, inputs, strict=True):
+        loop = predict_actions_loop(model, *map(torch.as_tensor, x), context).numpy()
+        np.testing.assert_allclose(pred, loop, atol=1e-5, rtol=0)
+
+
+def test_select_best_and_low_trajectories():
+    returns = [50.0, 300.0, 10.0, 120.0, 90.0]
+    lengths = [400, 1000, 100, 151, 150]
+    # Trajectory 2 has the lowest return but only 100 steps; 4 has exactly 150, not more.
+    assert select_trajectories(returns, lengths, 150) == (1, 0)
+    assert select_trajectories(returns, lengths, 50) == (1, 2)
+    with pytest.raises(SystemExit, match="no trajectory is longer than"):
+        select_trajectories(returns, lengths, 1000)
+
+
+def test_action_metrics():
+    recorded = np.stack([np.linspace(-1, 1, 50), np.sin(np.arange(50)), np.zeros(50)], 1)
+    pred = recorded.copy()
+    pred[:, 0] = -recorded[:, 0]
+    mae, corr = action_metrics(pred, recorded)
+    assert mae == pytest.approx(np.abs(2 * recorded[:, 0]).mean() / 3)
+    assert corr[0] == pytest.approx(-1.0) and corr[1] == pytest.approx(1.0)
+    assert np.isnan(corr[2])  # a constant joint has no correlation
+
+
+def test_iqm_and_bootstrap_interval():
+    # The SPEC's worked example: 8 runs near 320, 2 failed near 40.
+    rng = np.random.default_rng(0)
+    scores = np.concatenate([rng.normal(320, 25, 8), rng.normal(40, 15, 2)])
+    assert iqm(scores) == pytest.approx(scipy_trim_mean(scores))
+    assert iqm(np.arange(8.0)) == pytest.approx(3.5)
+    low, high = bootstrap_ci(scores, np.mean, np.random.default_rng(1))
+    assert low < scores.mean() < high
+    again = bootstrap_ci(scores, np.mean, np.random.default_rng(1))
+    assert again == (low, high)
+
+
+def scipy_trim_mean(x):
+    x = np.sort(x)
+    cut = int(0.25 * len(x))
+    return x[cut : len(x) - cut].mean()
+
+
+def test_closed_loop_rtg_bookkeeping(model, trajectories):
+    mean, std = state_stats(trajectories)
+    envs = make_envs("Hopper-v5", episodes=2, max_episode_steps=25)
+    out = rollout(model, envs, 3600.0, mean, std, 1000.0, context=20, seed=7, max_steps=25)
+    envs.close()
+    lengths, rewards, rtg = out["lengths"], out["rewards"], out["rtg"]
+    assert lengths.shape == (2,) and np.all((lengths >= 1) & (lengths <= 25))
+    for i, n in enumerate(lengths):
+        np.testing.assert_allclose(out["returns"][i], rewards[i, :n].sum())
+        assert np.all(rewards[i, n:] == 0)
+        # The return-to-go starts at target / scale and loses each reward / scale.
+        expected = 3.6 - np.concatenate([[0.0], np.cumsum(rewards[i, :n])]) / 1000.0
+        np.testing.assert_allclose(rtg[i, : n + 1], expected, atol=1e-5)
+
+    # The same episodes again, step by step with the left-padded one-forward-per-step loop:
+    # same seeds, same actions, same rewards.
+    env = gym.make("Hopper-v5", max_episode_steps=25)
+    for i, n in enumerate(lengths):
+        obs, _ = env.reset(seed=7 + i)
+        hist = {"s": [], "a": [], "r": [3.6]}
+        for t in range(n):
+            hist["s"].append((obs - mean) / std)
+            hist["a"].append(np.zeros(3, dtype=np.float32))
+            action = padded_window_action(
+                model,
+                torch.as_tensor(np.array(hist["s"], dtype=np.float32)),
+                torch.as_tensor(np.array(hist["a"])),
+                torch.as_tensor(np.array(hist["r"], dtype=np.float32)),
+                torch.arange(t + 1),
+                context=20,
+            ).numpy()
+            hist["a"][-1] = action
+            obs, reward, terminated, truncated, _ = env.step(action)
+            assert reward == pytest.approx(rewards[i, t], abs=1e-4)
+            hist["r"].append(hist["r"][-1] - reward / 1000.0)
+        assert terminated or truncated
+    env.close()
+
+
+def test_load_errors(local, trajectories, tmp_path):
+    with pytest.raises(SystemExit, match="error: model folder not found"):
+        load_model(str(tmp_path / "no-such-model"))
+    with pytest.raises(SystemExit, match="error: dataset file not found"):
+        load_dataset(str(tmp_path / "missing.pkl"), repo_id="unused")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="error: could not load a DecisionTransformerModel"):
+        load_model(str(tmp_path / "empty"))
+    # Another architecture's folder would load with random weights where names differ.
+    GPT2Model(GPT2Config(n_layer=1, n_embd=16, n_head=2, vocab_size=4)).save_pretrained(
+        tmp_path / "gpt2"
+    )
+    with pytest.raises(SystemExit, match="not a DecisionTransformerModel checkpoint"):
+        load_model(str(tmp_path / "gpt2"))
+    (tmp_path / "dict.pkl").write_bytes(pickle.dumps({"observations": 1}))
+    with pytest.raises(SystemExit, match="list of trajectory dicts"):
+        load_dataset(str(tmp_path / "dict.pkl"), repo_id="unused")
+    check_dataset(trajectories, 11, 3)
+    # A HalfCheetah-sized dataset (17-dim states, 6-dim actions) against the hopper model.
+    wrong = [
+        {"observations": np.zeros((5, 17)), "actions": np.zeros((5, 6)), "rewards": np.ones(5)}
+    ]
+    with pytest.raises(SystemExit, match=r"observations \(5, 17\).*do not match"):
+        check_dataset(wrong, 11, 3)
+    with pytest.raises(SystemExit, match="not a dict with observations"):
+        check_dataset([{"observations": np.zeros((5, 11))}], 11, 3)
+
+
+def test_plots_written(tmp_path):
+    recorded = np.random.default_rng(0).uniform(-1, 1, (120, 3))
+    plot_open_loop(recorded * 0.8, recorded, 0, "test", tmp_path / "joint.png")
+    plot_returns(np.arange(100.0), {"best": 99.0, "closed loop": 50.0}, tmp_path / "returns.png")
+    for name in ("joint.png", "returns.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_offline_with_empty_cache_is_one_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    cache = str(tmp_path / "cache")
+    result = run_script(SCRIPT, "--cache-dir", cache, check=False)
+    assert_user_error(
+        result, f"could not load model '{HUB_MODEL}'", "HF_HUB_OFFLINE", cache, "--model FOLDER"
+    )
+
+
+def test_unreachable_hub_is_one_clear_error(local, tmp_path, monkeypatch):
+    # Nothing listens on port 9. The one probe request is refused at once and names the reason;
+    # without it the Hub client would retry with backoff for about 20 s, logging each retry.
+    monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    cache = str(tmp_path / "cache")
+    result = run_script(SCRIPT, "--model", local["model"], "--cache-dir", cache, check=False)
+    assert_user_error(
+        result, "could not fetch 'data/hopper-medium-v2.pkl'", "ConnectError", "--dataset FILE.pkl"
+    )
+
+
+def fill_hub_cache(cache, repo_type, repo_id, files):
+    """Lay files out as the Hugging Face cache does after a download."""
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    folder = cache / f"{repo_type}s--{repo_id.replace('/', '--')}"
+    (folder / "refs").mkdir(parents=True)
+    (folder / "refs" / "main").write_text(commit)
+    for name, source in files.items():
+        target = folder / "snapshots" / commit / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(source, target)
+
+
+def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
+    # The default Hub names, served by HF_HUB_OFFLINE=1 from a cache laid out as a download
+    # leaves it: the same loading code as with the real checkpoint and data.
+    cache = tmp_path / "cache"
+    model_dir = local["root"] / "model"
+    fill_hub_cache(cache, "model", HUB_MODEL, {p.name: p for p in model_dir.iterdir()})
+    fill_hub_cache(cache, "dataset", HUB_DATASET[0], {HUB_DATASET[1]: local["dataset"]})
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    result = run_script(
+        SCRIPT,
+        *("--cache-dir", str(cache), "--runs-dir", str(tmp_path / "runs")),
+        *("--all-trajectories", "--closed-loop", "--episodes", "2", "--max-episode-steps", "30"),
+        *("--target-return", "3600", "1800"),
+    )
+    summary = result.summary
+    assert list(summary) == [
+        "best_return",
+        "best_mae",
+        "best_corr",
+        "low_return",
+        "low_mae",
+        "low_corr",
+        "open_loop_seconds",
+        "eval_mean_return",
+        "eval_normalized_score",
+        "closed_loop_seconds",
+        "run_dir",
+    ]
+    returns = [t["rewards"].sum() for t in load_dataset(local["dataset"], "unused")]
+    assert summary["best_return"] == pytest.approx(max(returns), abs=1e-3)
+    assert 0 <= summary["best_mae"] <= 2 and -1 <= summary["low_corr"] <= 1
+    assert summary["eval_normalized_score"] == pytest.approx(
+        normalized_score(summary["eval_mean_return"]), abs=1e-3
+    )
+    run_dir = summary["run_dir"]
+    assert os.path.basename(run_dir).startswith("Hopper-v5__decision_transformer_eval__1__")
+    for png in ("open_loop_best_joint0.png", "dataset_returns.png"):
+        assert os.path.getsize(os.path.join(run_dir, png)) > 1000
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
+    scalars = read_scalars(run_dir)
+    assert [step for step, _ in scalars["eval/episodic_return"]] == [0, 1]
+    assert [step for step, _ in scalars["eval/normalized_score"]] == [0, 1]
+    assert np.mean([v for _, v in scalars["eval/episodic_return"]]) == pytest.approx(
+        summary["eval_mean_return"], abs=1e-3
+    )
+    assert sorted(step for step, _ in scalars["sweep/return_mean"]) == [1800, 3600]
+    assert scalars["dataset/trajectories"] == [(0, len(LENGTHS))]
+    assert scalars["open_loop/best_mae"][0][1] == pytest.approx(summary["best_mae"], abs=1e-4)
+    assert "open_loop/all_mae_mean" in scalars
+    events = EventAccumulator(run_dir, size_guidance={"images": 0, "tensors": 0})
+    events.Reload()
+    assert {"open_loop/best_trajectory", "dataset/returns"} <= set(events.Tags()["images"])
+    assert {"dataset/text_summary", "hyperparameters/text_summary"} <= set(events.Tags()["tensors"])
