@@ -290,6 +290,8 @@ if __name__ == "__main__":
             break
         except FileExistsError:
             unix_time += 1
+        except OSError as error:  # e.g. --runs-dir names a file
+            raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -355,6 +357,7 @@ if __name__ == "__main__":
                 f"SPS={int(global_step / train_seconds)}"
             )
             pending_logs.clear()
+            writer.flush()  # the writer's thread would otherwise compete with the timed loop
             started = time.perf_counter()
         if stop:
             break

@@ -540,6 +540,8 @@ if __name__ == "__main__":
             break
         except FileExistsError:
             unix_time += 1
+        except OSError as error:  # e.g. --runs-dir names a file
+            raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",

@@ -110,6 +110,31 @@ def q_learning_update(q_table, obs, action, reward, next_obs, terminated, learni
     return td_error
 
 
+def run_episode(env: gym.Env, q_table, epsilon: float, args: Args, abs_td_errors: list) -> float:
+    """One training episode: epsilon-greedy steps, each followed by its Q update.
+
+    Appends every step's |TD error| to `abs_td_errors`; returns the episode's return. (A
+    function, not inline in the main block: CPython reads locals faster than globals.)
+    """
+    num_actions, learning_rate, gamma = len(q_table[0]), args.learning_rate, args.gamma
+    obs, _ = env.reset()
+    episode_return, done = 0.0, False
+    while not done:
+        if random.random() < epsilon:
+            action = random.randrange(num_actions)
+        else:
+            q_values = q_table[obs]
+            action = q_values.index(max(q_values))
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        td_error = q_learning_update(
+            q_table, obs, action, reward, next_obs, terminated, learning_rate, gamma
+        )
+        abs_td_errors.append(abs(td_error))
+        episode_return += reward
+        obs, done = next_obs, terminated or truncated
+    return episode_return
+
+
 def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
     """Expected undiscounted return from the start distribution within `horizon` steps.
 
@@ -203,6 +228,8 @@ if __name__ == "__main__":
             break
         except FileExistsError:
             unix_time += 1
+        except OSError as error:  # e.g. --runs-dir names a file
+            raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -222,28 +249,8 @@ if __name__ == "__main__":
         started = time.perf_counter()
         for episode in range(args.total_episodes):
             epsilon = epsilon_at(episode, args)
-            obs, _ = env.reset()
-            episode_return, episode_start, done = 0.0, len(abs_td_errors), False
-            while not done:
-                if random.random() < epsilon:
-                    action = random.randrange(num_actions)
-                else:
-                    q_values = q_table[obs]
-                    action = q_values.index(max(q_values))
-                next_obs, reward, terminated, truncated, _ = env.step(action)
-                td_error = q_learning_update(
-                    q_table,
-                    obs,
-                    action,
-                    reward,
-                    next_obs,
-                    terminated,
-                    args.learning_rate,
-                    args.gamma,
-                )
-                abs_td_errors.append(abs(td_error))
-                episode_return += reward
-                obs, done = next_obs, terminated or truncated
+            episode_start = len(abs_td_errors)
+            episode_return = run_episode(env, q_table, epsilon, args, abs_td_errors)
             length = len(abs_td_errors) - episode_start
             global_step += length
             mean_abs_td = sum(abs_td_errors[episode_start:]) / length
@@ -264,6 +271,7 @@ if __name__ == "__main__":
                     f"SPS={int(global_step / train_seconds)}"
                 )
                 pending_logs.clear()
+                writer.flush()  # the writer's thread would otherwise compete with the timed loop
                 started = time.perf_counter()
         window = min(2000, len(abs_td_errors))
         print(

@@ -160,6 +160,16 @@ def test_bad_input_is_one_clear_line(flags, fragments, tmp_path):
     assert not os.listdir(tmp_path)  # nothing written for a rejected run
 
 
+def test_a_runs_dir_that_is_a_file_is_one_clear_line(tmp_path):
+    not_a_folder = tmp_path / "runs"
+    not_a_folder.write_text("")
+    result = run_script(
+        "qlearning_tabular.py", "--total-episodes", "5", "--runs-dir", str(not_a_folder),
+        check=False,
+    )  # fmt: skip
+    assert_user_error(result, "cannot create", str(not_a_folder))
+
+
 def test_a_table_of_the_wrong_shape_is_rejected(tmp_path):
     table = tmp_path / "q_table.npy"
     np.save(table, np.zeros((16, 4)))
