@@ -229,7 +229,8 @@ def returns_to_go(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.nd
 
 
 def normalize(x: torch.Tensor) -> torch.Tensor:
-    return (x - x.mean()) / (x.std(correction=0) + 1e-8)
+    std, mean = torch.std_mean(x, correction=0)
+    return (x - mean) / (std + 1e-8)
 
 
 def compute_loss(agent: Agent, obs, actions, returns, args: Args):
