@@ -15,6 +15,7 @@ import os
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -126,8 +127,6 @@ def parse_summary(output: str) -> dict[str, str] | None:
 
 def run_remote(command: list[str]) -> tuple[int, str, dict[str, bytes]]:
     """A Ray task: run in a scratch folder, send back the output and the run folder's files."""
-    import tempfile
-
     with tempfile.TemporaryDirectory() as scratch:
         returncode, output = run_job(command, scratch, os.getcwd())
         files = {
