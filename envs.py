@@ -5,7 +5,8 @@ Each step costs -1, the goal pays +100 and lava -50, both ending the episode. Wi
 `wind_prob` a move is blown 90 degrees off course. Moves past the border are clipped.
 
 Importing this module registers `WindyGrid-v0` (200-step `TimeLimit`, and a NumPy vector env
-for `gymnasium.make_vec`), so `gymnasium.make("envs:WindyGrid-v0")` works from any program.
+for `gymnasium.make_vec`); `gymnasium.make("envs:WindyGrid-v0")` imports it first, which works
+from any program that has this folder on `sys.path`.
 """
 
 from __future__ import annotations
@@ -212,6 +213,11 @@ def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | Vector
         return gym.make_vec(env_id, num_envs=num_envs, **kwargs)
     except gym.error.Error as error:
         raise SystemExit(f"error: cannot make environment {env_id!r}: {error}") from None
+    except ModuleNotFoundError as error:  # an optional dependency of that env (jax, box2d, ...)
+        raise SystemExit(
+            f"error: cannot make environment {env_id!r}: it needs the Python package "
+            f"{error.name!r}, which is not installed"
+        ) from None
 
 
 if "WindyGrid-v0" not in gym.registry:

@@ -1,8 +1,11 @@
 """Helpers for tests that run a script the way a user does: in a subprocess."""
 
+import io
 import os
+import runpy
 import subprocess
 import sys
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -23,6 +26,33 @@ def run_script(script: str, *args: str, check: bool = True) -> subprocess.Comple
     )
     if check:
         assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+        result.summary = parse_summary(result.stdout)
+    return result
+
+
+def run_in_process(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """Run a script's main block in this process, as `python script args...` would.
+
+    It saves the interpreter's start-up and the imports (torch alone takes seconds). An
+    `error: ...` SystemExit becomes one line on stderr and exit status 1, as Python does; any
+    other exception propagates and fails the test, as a traceback would fail a user.
+    """
+    stdout, stderr, argv = io.StringIO(), io.StringIO(), sys.argv
+    sys.argv, returncode = [str(ROOT / script), *args], 0
+    try:
+        with redirect_stdout(stdout), redirect_stderr(stderr):
+            runpy.run_path(str(ROOT / script), run_name="__main__")
+    except SystemExit as exit_:
+        if isinstance(exit_.code, str):
+            stderr.write(exit_.code + "\n")
+            returncode = 1
+        else:
+            returncode = exit_.code or 0
+    finally:
+        sys.argv = argv
+    result = subprocess.CompletedProcess(sys.argv, returncode, stdout.getvalue(), stderr.getvalue())
+    if check:
+        assert returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
         result.summary = parse_summary(result.stdout)
     return result
 
