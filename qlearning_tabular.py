@@ -11,7 +11,9 @@ import math
 import os
 import random
 import time
+from collections import deque
 from dataclasses import dataclass
+from typing import Annotated
 
 import gymnasium as gym
 import numpy as np
@@ -42,8 +44,11 @@ class Args:
     """the epsilon that exploration decays towards"""
     exploration_decay: float = 3.0
     """epsilon = end_e + (start_e - end_e) * exp(-exploration_decay * episode / total_episodes)"""
-    max_episode_steps: int | None = None
-    """episode cap (default: the env's registered limit; 1000 where it has none)"""
+    max_episode_steps: Annotated[
+        int | None,
+        tyro.conf.arg(help_behavior_hint="(default: the env's limit; 1000 where it has none)"),
+    ] = None
+    """episode cap"""
     eval_episodes: int = 200
     """number of greedy evaluation episodes after training"""
     save_model: bool = False
@@ -55,9 +60,18 @@ class Args:
 
 
 def check_args(args: Args) -> None:
+    # nan passes every range check below (each comparison is False), so refuse it first
+    not_finite = [
+        f"--{name.replace('_', '-')} must be a finite number"
+        for name, value in vars(args).items()
+        if isinstance(value, float) and not math.isfinite(value)
+    ]
+    if not_finite:
+        raise SystemExit("error: " + "; ".join(not_finite))
     problems = [
         message
         for bad, message in [
+            (args.seed < 0, "--seed must be >= 0"),
             (args.total_episodes < 1, "--total-episodes must be at least 1"),
             (not 0 < args.learning_rate <= 1, "--learning-rate must be in (0, 1]"),
             (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
@@ -93,6 +107,27 @@ def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
             f"{env.observation_space} observations and {env.action_space} actions"
         )
     return env
+
+
+def load_q_table(path: str, num_states: int, num_actions: int) -> np.ndarray:
+    """Load a Q table saved by `--save-model`; any other file is one error line."""
+    try:
+        table = np.load(path)  # allow_pickle stays off: unpickling could run arbitrary code
+    except (OSError, ValueError, EOFError):
+        raise SystemExit(
+            f"error: cannot load {path}: not a .npy file saved with --save-model"
+        ) from None
+    if not isinstance(table, np.ndarray):  # np.load opens any zip (an .npz, a torch .pt) too
+        table.close()
+        raise SystemExit(f"error: cannot load {path}: an archive, not a .npy Q table")
+    if not np.issubdtype(table.dtype, np.floating) and not np.issubdtype(table.dtype, np.integer):
+        raise SystemExit(f"error: cannot load {path}: it holds {table.dtype} values, not numbers")
+    if table.shape != (num_states, num_actions):
+        raise SystemExit(
+            f"error: cannot load {path}: it holds a {table.shape} table; this env needs "
+            f"({num_states}, {num_actions})"
+        )
+    return table.astype(float)
 
 
 def epsilon_at(episode: int, args: Args) -> float:
@@ -178,19 +213,30 @@ def evaluate(env: gym.Env, q_table: np.ndarray, episodes: int, seed: int):
     return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
 
 
+def visited_states(q_table: np.ndarray) -> np.ndarray:
+    """The states whose Q values were ever updated: the agent acted from them.
+
+    On WindyGrid every reward is non-zero, so an update leaves its row non-zero (barring an
+    exact cancellation); a row of zeros is a state the agent never left.
+    """
+    return (q_table != 0).any(axis=1)
+
+
 def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray) -> Figure:
-    """V(s) = max_a Q(s, a) as a heatmap, with the greedy action drawn in every open cell."""
-    terminal = grid.terminal.reshape(grid.size, grid.size)
-    values = np.ma.masked_array(q_table.max(axis=1).reshape(terminal.shape), mask=terminal)
+    """V(s) = max_a Q(s, a) as a heatmap, the greedy action in every visited open cell."""
+    visited = visited_states(q_table)
+    blank = (grid.terminal | ~visited).reshape(grid.size, grid.size)
+    values = np.ma.masked_array(q_table.max(axis=1).reshape(blank.shape), mask=blank)
     fig = Figure(figsize=(6, 5.2))
     ax = fig.subplots()
-    image = ax.imshow(values, cmap="viridis")  # terminal cells stay blank: they have no value
+    image = ax.imshow(values, cmap="viridis")  # terminal and unvisited cells have no value
     fig.colorbar(image, ax=ax, label="V(s) = max_a Q(s, a)")
     for s, action in enumerate(q_table.argmax(axis=1)):
         mark = "G" if s == grid.goal_state else "#" if s in grid.lava_states else "↑↓←→"[action]
-        colour = "white" if not grid.terminal[s] else "black"
+        mark = mark if visited[s] or grid.terminal[s] else "?"
+        colour = "white" if visited[s] and not grid.terminal[s] else "black"
         ax.text(s % grid.size, s // grid.size, mark, ha="center", va="center", color=colour)
-    ax.set_title("Greedy policy and state values")
+    ax.set_title("Greedy policy and state values (?: never visited)")
     ax.set_xticks(range(grid.size))
     ax.set_yticks(range(grid.size))
     return fig
@@ -203,15 +249,11 @@ if __name__ == "__main__":
     eval_env = make_env(args.env_id, args.max_episode_steps)
     num_states, num_actions = env.observation_space.n, env.action_space.n
     if args.load_model is not None:
-        try:
-            saved_table = np.load(args.load_model)
-        except (OSError, ValueError) as error:
-            raise SystemExit(f"error: cannot read {args.load_model}: {error}") from None
-        if saved_table.shape != (num_states, num_actions):
-            raise SystemExit(
-                f"error: {args.load_model} holds a {saved_table.shape} table; {args.env_id} "
-                f"needs ({num_states}, {num_actions})"
-            )
+        saved_table = load_q_table(args.load_model, num_states, num_actions)
+    has_model = hasattr(env.unwrapped, "P")
+    if has_model:
+        horizon = env.spec.max_episode_steps
+        optimum = exact_expected_return(env, horizon)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -219,9 +261,11 @@ if __name__ == "__main__":
     env.action_space.seed(args.seed)
 
     unix_time = int(time.time())
+    # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
+    suffix = "-eval" if args.load_model is not None else ""
     while True:  # never reuse another run's folder
         run_dir = os.path.join(
-            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}"
+            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
         )
         try:
             os.makedirs(run_dir)
@@ -240,12 +284,14 @@ if __name__ == "__main__":
     # several times faster than NumPy scalar indexing.
     q_table = [[0.0] * num_actions for _ in range(num_states)]
     abs_td_errors = []
-    global_step, train_seconds = 0, 0.0
+    global_step, train_seconds, regret = 0, 0.0, 0.0
     if args.load_model is None:
         # TensorBoard's pure-Python writer costs about 25 us a scalar, as much as ten env
-        # steps, so episode scalars are buffered and written at each progress report,
-        # outside the timed loop.
-        pending_logs, report_every = [], max(1, args.total_episodes // 10)
+        # steps, so episode scalars are buffered and written outside the timed loop: at each
+        # progress report, and at least every few seconds, so that a killed run keeps all
+        # but its last seconds.
+        pending_logs, recent_returns = [], deque(maxlen=100)
+        report_every = max(1, args.total_episodes // 10)
         started = time.perf_counter()
         for episode in range(args.total_episodes):
             epsilon = epsilon_at(episode, args)
@@ -255,21 +301,30 @@ if __name__ == "__main__":
             global_step += length
             mean_abs_td = sum(abs_td_errors[episode_start:]) / length
             pending_logs.append((global_step, episode_return, length, epsilon, mean_abs_td))
+            recent_returns.append(episode_return)
 
-            if (episode + 1) % report_every == 0 or episode + 1 == args.total_episodes:
+            report = (episode + 1) % report_every == 0 or episode + 1 == args.total_episodes
+            if report or time.perf_counter() - started >= 5.0:
                 train_seconds += time.perf_counter() - started
                 for step, episode_return, length, epsilon, mean_abs_td in pending_logs:
                     writer.add_scalar("charts/episodic_return", episode_return, step)
                     writer.add_scalar("charts/episodic_length", length, step)
                     writer.add_scalar("charts/epsilon", epsilon, step)
                     writer.add_scalar("losses/td_error", mean_abs_td, step)
+                    if has_model:  # what the episodes so far fell short of the optimum
+                        regret += optimum - episode_return
+                        writer.add_scalar("charts/regret", regret, step)
                 writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
-                recent = [log[1] for log in pending_logs[-100:]]
-                print(
-                    f"episode={episode + 1}/{args.total_episodes} global_step={global_step} "
-                    f"mean_return={np.mean(recent):.2f} epsilon={epsilon:.3f} "
-                    f"SPS={int(global_step / train_seconds)}"
-                )
+                if has_model and report:  # a learning curve free of evaluation noise
+                    greedy_table = np.eye(num_actions)[np.argmax(q_table, axis=1)]
+                    expected_return = exact_expected_return(env, horizon, greedy_table)
+                    writer.add_scalar("charts/expected_return", expected_return, global_step)
+                if report:
+                    print(
+                        f"episode={episode + 1}/{args.total_episodes} global_step={global_step} "
+                        f"mean_return={np.mean(recent_returns):.2f} epsilon={epsilon:.3f} "
+                        f"SPS={int(global_step / train_seconds)}"
+                    )
                 pending_logs.clear()
                 writer.flush()  # the writer's thread would otherwise compete with the timed loop
                 started = time.perf_counter()
@@ -290,11 +345,9 @@ if __name__ == "__main__":
     if successes is not None:
         summary["eval_success_rate"] = float(np.mean(successes))
         writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
-    if hasattr(env.unwrapped, "P"):
-        horizon = env.spec.max_episode_steps
-        greedy = np.eye(num_actions)[q_table.argmax(axis=1)]
-        summary["eval_expected_return"] = exact_expected_return(env, horizon, greedy)
-        optimum = exact_expected_return(env, horizon)
+    if has_model:
+        greedy_table = np.eye(num_actions)[q_table.argmax(axis=1)]
+        summary["eval_expected_return"] = exact_expected_return(env, horizon, greedy_table)
         writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
         writer.add_scalar("eval/optimal_return", optimum, global_step)
         print(
@@ -308,10 +361,13 @@ if __name__ == "__main__":
 
     if isinstance(env.unwrapped, envs.WindyGrid):
         grid = env.unwrapped
-        arrows = {s: envs.ARROWS[a] for s, a in enumerate(q_table.argmax(axis=1))}
+        visited = visited_states(q_table)
+        arrows = {
+            s: envs.ARROWS[a] if visited[s] else "?" for s, a in enumerate(q_table.argmax(axis=1))
+        }
         for s in [grid.goal_state, *grid.lava_states]:
             del arrows[s]
-        print("greedy policy:\n" + envs.grid_text(grid, arrows))
+        print("greedy policy (?: never visited):\n" + envs.grid_text(grid, arrows))
         figure = value_heatmap(grid, q_table)
         figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
         writer.add_figure("eval/value_heatmap", figure, global_step)

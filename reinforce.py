@@ -7,9 +7,11 @@ Discrete observations are one-hot encoded, Box observations used as float vector
 must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
 """
 
+import math
 import os
 import random
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -31,7 +33,7 @@ class Args:
     """seed of the experiment"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
+    cuda: bool = True
     """if toggled, use CUDA when it is available"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (Discrete actions; Discrete or Box observations)"""
@@ -68,9 +70,18 @@ class Args:
 
 
 def check_args(args: Args) -> None:
+    # nan passes every range check below (each comparison is False), so refuse it first
+    not_finite = [
+        f"--{name.replace('_', '-')} must be a finite number"
+        for name, value in vars(args).items()
+        if isinstance(value, float) and not math.isfinite(value)
+    ]
+    if not_finite:
+        raise SystemExit("error: " + "; ".join(not_finite))
     problems = [
         message
         for bad, message in [
+            (args.seed < 0, "--seed must be >= 0"),
             (args.total_episodes < 1, "--total-episodes must be at least 1"),
             (args.total_timesteps is not None and args.total_timesteps < 1,
              "--total-timesteps must be at least 1"),
@@ -127,6 +138,34 @@ class Agent(nn.Module):
         return self.actor(self.trunk(self.encode(obs))).softmax(dim=-1)
 
 
+def load_agent(agent: Agent, path: str, device: torch.device) -> None:
+    """Load a state_dict saved by `--save-model` into `agent`; any other file is one error line."""
+    try:
+        # weights_only: unpickling arbitrary objects could run arbitrary code
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, KeyError, ...
+        raise SystemExit(
+            f"error: cannot load {path}: not a state dict saved with --save-model "
+            f"({type(error).__name__})"
+        ) from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise SystemExit(
+            f"error: cannot load {path}: it holds a {type(state).__name__}, not a state dict "
+            f"saved with --save-model"
+        )
+    expected = agent.state_dict()
+    for name in [*expected, *state]:
+        if name not in state or name not in expected:
+            where = "is missing from the file" if name not in state else "is not in this Agent"
+            raise SystemExit(f"error: cannot load {path}: weight {name} {where}")
+        if state[name].shape != expected[name].shape:
+            raise SystemExit(
+                f"error: cannot load {path}: weight {name} has shape {tuple(state[name].shape)} "
+                f"in the file and {tuple(expected[name].shape)} in this Agent"
+            )
+    agent.load_state_dict(state)
+
+
 def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device, greedy=False):
     """The current policy as a NumPy function for rollouts: (observations, rng) -> actions.
 
@@ -166,7 +205,8 @@ def collect_episodes(vector_env, policy, num_episodes: int, rng):
     """Run exactly `num_episodes` whole episodes from a reset with `policy(obs, rng)`.
 
     Returns per-step arrays of shape (steps, num_envs): obs, actions, rewards, dones (last step
-    of an episode) and valid (a real sample), plus each episode's return, length and success.
+    of an episode) and valid (a real sample), plus each episode's return, length, success and
+    end step (the number of samples in the batch when it ended).
     """
     num_envs = vector_env.num_envs
     # Each env runs a share of the episodes fixed before any starts: keeping whichever
@@ -203,6 +243,10 @@ def collect_episodes(vector_env, policy, num_episodes: int, rng):
     starts = np.concatenate(([0], ends[:-1] + 1))
     batch["episode_returns"] = np.add.reduceat(batch["rewards"].T[by_env], starts)
     batch["episode_lengths"] = ends - starts + 1
+    # nonzero walks dones.T env by env, in time order: the episodes' order above
+    batch["episode_end_steps"] = (
+        batch["valid"].sum(axis=1).cumsum()[np.nonzero(batch["dones"].T)[1]]
+    )
     has_success = len(successes) == len(steps)
     batch["episode_successes"] = np.array(successes).T[by_env][ends] if has_success else None
     return batch
@@ -229,13 +273,49 @@ def compute_loss(agent: Agent, obs, actions, returns, args: Args):
     log_pi = logits.log_softmax(dim=-1)  # log pi(. | s); torch's Categorical costs a third more
     log_probs = log_pi.gather(1, actions.long()[:, None]).squeeze(1)
     entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
+    return_to_go_std = returns.std(correction=0).item()
     if args.normalize_returns:
         # Raw returns here span about -200..+100: unnormalised, their scale swamps the
         # gradient and the policy does not converge.
         returns = normalize(returns)
     policy_loss = -(log_probs * returns).mean()
     loss = policy_loss
-    return loss, {"losses/policy_loss": policy_loss.item(), "losses/entropy": entropy.item()}
+    scalars = {
+        "losses/policy_loss": policy_loss.item(),
+        "losses/entropy": entropy.item(),
+        "charts/return_to_go_std": return_to_go_std,
+    }
+    return loss, scalars
+
+
+def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
+    """Expected undiscounted return from the start distribution within `horizon` steps.
+
+    `policy[s, a]` holds action probabilities; None gives the optimum. Computed by backward
+    induction on the env's transition model `P`, so it carries no sampling noise.
+    """
+    model = env.unwrapped.P
+    num_states, num_actions = len(model), len(model[0])
+    expected_reward = np.zeros((num_states, num_actions))
+    continuation = np.zeros((num_states, num_actions, num_states))  # P(s' | s, a), s' not terminal
+    for s, actions in model.items():
+        for a, outcomes in actions.items():
+            for prob, next_state, reward, terminated in outcomes:
+                expected_reward[s, a] += prob * reward
+                if not terminated:
+                    continuation[s, a, next_state] += prob
+    values = np.zeros(num_states)
+    for _ in range(horizon):
+        q_values = expected_reward + continuation @ values
+        values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(axis=1)
+    return float(env.unwrapped.initial_state_distrib @ values)
+
+
+def policy_table(agent: Agent, num_states: int, device: torch.device, greedy=False) -> np.ndarray:
+    """pi(a | s) for every state of a Discrete observation space; greedy: one-hot rows."""
+    with torch.inference_mode():
+        probs = agent.action_probs(torch.arange(num_states, device=device)).double().cpu().numpy()
+    return np.eye(probs.shape[1])[probs.argmax(axis=1)] if greedy else probs
 
 
 if __name__ == "__main__":
@@ -253,19 +333,24 @@ if __name__ == "__main__":
     obs_space = vector_env.single_observation_space
     agent = Agent(obs_space, vector_env.single_action_space.n, args.hidden_size).to(device)
     if args.load_model is not None:
-        try:
-            agent.load_state_dict(torch.load(args.load_model, map_location=device))
-        except (OSError, RuntimeError, ValueError) as error:
-            first_line = str(error).strip().splitlines()[0]
-            raise SystemExit(f"error: cannot load {args.load_model}: {first_line}") from None
+        load_agent(agent, args.load_model, device)
+    # The vector env hides its sub-envs' transition model; one single env of the id exposes it.
+    model_env = envs.make(args.env_id)
+    has_model = hasattr(model_env.unwrapped, "P") and isinstance(obs_space, gym.spaces.Discrete)
+    if has_model:
+        # CliffWalking has no time limit: 1000 steps stand in for its endless horizon
+        horizon = model_env.spec.max_episode_steps or 1000
+        optimum = exact_expected_return(model_env, horizon)
 
     vector_env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 10_000)  # evaluation never replays a training seed
 
     unix_time = int(time.time())
+    # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
+    suffix = "-eval" if args.load_model is not None else ""
     while True:  # never reuse another run's folder
         run_dir = os.path.join(
-            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}"
+            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
         )
         try:
             os.makedirs(run_dir)
@@ -283,10 +368,11 @@ if __name__ == "__main__":
     # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
     num_updates = 0 if args.load_model else -(-args.total_episodes // args.episodes_per_batch)
-    global_step, train_seconds = 0, 0.0
+    global_step, train_seconds, regret, reported = 0, 0.0, 0.0, 0.0
     # TensorBoard's pure-Python writer costs about 25 us a scalar, so scalars are buffered
-    # and written at each progress report, outside the timed training loop.
-    pending_logs, report_every = [], max(1, num_updates // 10)
+    # and written outside the timed loop: at each progress report, and at least every
+    # few seconds, so that a killed run keeps all but its last seconds.
+    pending_logs, recent_returns = [], deque(maxlen=100)
     started = time.perf_counter()
     for update in range(1, num_updates + 1):
         num_episodes = min(
@@ -296,7 +382,6 @@ if __name__ == "__main__":
             vector_env, rollout_policy(agent, obs_space, device), num_episodes, rng
         )
         valid = batch["valid"]
-        global_step += int(valid.sum())
         returns = returns_to_go(batch["rewards"], batch["dones"], args.gamma)[valid]
         obs = torch.as_tensor(batch["obs"][valid], device=device)
         actions = torch.as_tensor(batch["actions"][valid], device=device)
@@ -309,20 +394,33 @@ if __name__ == "__main__":
         nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
         optimizer.step()
 
+        end_steps = global_step + batch["episode_end_steps"]
+        global_step += int(valid.sum())
         pending_logs.append(
-            (global_step, batch["episode_returns"], batch["episode_lengths"], losses)
+            (global_step, end_steps, batch["episode_returns"], batch["episode_lengths"], losses)
         )
-        stop = args.total_timesteps is not None and global_step >= args.total_timesteps
+        recent_returns.extend(batch["episode_returns"])
+        # The run ends with whichever budget runs out first; progress is reported in tenths.
+        progress = max(update / num_updates, global_step / (args.total_timesteps or math.inf))
+        report = math.floor(10 * progress) > math.floor(10 * reported) or progress >= 1
         is_eval_update = args.eval_interval and update % args.eval_interval == 0
-        if update % report_every == 0 or update == num_updates or stop or is_eval_update:
+        if report or is_eval_update or time.perf_counter() - started >= 5.0:
             train_seconds += time.perf_counter() - started
-            for step, episode_returns, episode_lengths, scalars in pending_logs:
-                for episode_return, length in zip(episode_returns, episode_lengths, strict=True):
-                    writer.add_scalar("charts/episodic_return", episode_return, step)
-                    writer.add_scalar("charts/episodic_length", length, step)
+            for step, end_steps, episode_returns, episode_lengths, scalars in pending_logs:
+                # each episode at the step at which it ended, in the order they ended
+                for i in np.argsort(end_steps, kind="stable"):
+                    writer.add_scalar("charts/episodic_return", episode_returns[i], end_steps[i])
+                    writer.add_scalar("charts/episodic_length", episode_lengths[i], end_steps[i])
+                    if has_model:  # what the episodes so far fell short of the optimum
+                        regret += optimum - episode_returns[i]
+                        writer.add_scalar("charts/regret", regret, end_steps[i])
                 for tag, value in scalars.items():
                     writer.add_scalar(tag, value, step)
             writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
+            if has_model and (report or is_eval_update):  # a learning curve free of noise
+                greedy_table = policy_table(agent, obs_space.n, device, greedy=True)
+                expected_return = exact_expected_return(model_env, horizon, greedy_table)
+                writer.add_scalar("charts/expected_return", expected_return, global_step)
             if is_eval_update:
                 greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
                 greedy = collect_episodes(eval_env, greedy_policy, args.interval_eval_episodes, rng)
@@ -330,16 +428,17 @@ if __name__ == "__main__":
                     "charts/greedy_return", greedy["episode_returns"].mean(), global_step
                 )
                 writer.add_scalar("charts/train_seconds", train_seconds, global_step)
-            recent = np.concatenate([log[1] for log in pending_logs])[-100:]
-            print(
-                f"update={update}/{num_updates} global_step={global_step} "
-                f"mean_return={recent.mean():.2f} entropy={losses['losses/entropy']:.3f} "
-                f"SPS={int(global_step / train_seconds)}"
-            )
+            if report:
+                reported = progress
+                print(
+                    f"[{100 * min(progress, 1):3.0f}%] update={update} global_step={global_step} "
+                    f"mean_return={np.mean(recent_returns):.2f} "
+                    f"entropy={losses['losses/entropy']:.3f} SPS={int(global_step / train_seconds)}"
+                )
             pending_logs.clear()
             writer.flush()  # the writer's thread would otherwise compete with the timed loop
             started = time.perf_counter()
-        if stop:
+        if progress >= 1:
             break
 
     greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
@@ -351,6 +450,19 @@ if __name__ == "__main__":
     if successes is not None:
         summary["eval_success_rate"] = float(np.mean(successes))
         writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
+    if has_model:
+        sampling_table = policy_table(agent, obs_space.n, device)
+        greedy_table = policy_table(agent, obs_space.n, device, greedy=True)
+        summary["eval_expected_return"] = exact_expected_return(model_env, horizon, greedy_table)
+        stochastic = exact_expected_return(model_env, horizon, sampling_table)
+        writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
+        writer.add_scalar("eval/expected_return_stochastic", stochastic, global_step)
+        writer.add_scalar("eval/optimal_return", optimum, global_step)
+        print(
+            f"exact expected return over {horizon} steps: greedy policy "
+            f"{summary['eval_expected_return']:.3f}, sampling policy {stochastic:.3f}, "
+            f"optimum {optimum:.3f}"
+        )
     print(
         f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
         f"(std {np.std(returns):.3f}), mean length {np.mean(evaluation['episode_lengths']):.1f}"
@@ -361,6 +473,7 @@ if __name__ == "__main__":
 
     vector_env.close()
     eval_env.close()
+    model_env.close()
     writer.close()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
     print(

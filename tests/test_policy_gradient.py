@@ -2,13 +2,16 @@
 
 import importlib
 import os
-from concurrent.futures import ThreadPoolExecutor
+import subprocess
+import sys
+import time
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import assert_user_error, read_scalars, run_script
+from scripttools import ROOT, assert_user_error, read_scalars, run_in_process, run_script
 
 import a2c
 import envs
@@ -72,7 +75,8 @@ def test_reinforce_loss_and_its_normalisation_switch():
         weights = reinforce.normalize(returns) if normalize else returns
         assert loss.item() == pytest.approx(-(log_probs * weights).mean().item(), rel=1e-5)
         assert logs["losses/policy_loss"] == pytest.approx(loss.item())
-        assert set(logs) == {"losses/policy_loss", "losses/entropy"}
+        assert set(logs) == {"losses/policy_loss", "losses/entropy", "charts/return_to_go_std"}
+        assert logs["charts/return_to_go_std"] == pytest.approx(returns.std(correction=0).item())
 
 
 def test_a2c_critic_target_switch_and_advantage():
@@ -90,13 +94,22 @@ def test_a2c_critic_target_switch_and_advantage():
         loss, logs = a2c.compute_loss(agent, obs, actions, returns, args)
         target = a2c.normalize(returns) if normalize_target else returns
         assert logs["losses/value_loss"] == pytest.approx(((values - target) ** 2).mean().item())
-        assert logs["charts/return_std"] == pytest.approx(target.std(correction=0).item())
+        assert logs["charts/return_to_go_std"] == pytest.approx(returns.std(correction=0).item())
         advantage = target - values
-        assert logs["charts/advantage_std"] == pytest.approx(advantage.std(correction=0).item())
+        ratio = advantage.std(correction=0) / target.std(correction=0)
+        assert logs["charts/advantage_std_ratio"] == pytest.approx(ratio.item(), rel=1e-5)
         log_probs = torch.log_softmax(logits, -1)[torch.arange(4), actions].detach()
         policy_loss = -(log_probs * a2c.normalize(advantage)).mean().item()
         assert logs["losses/policy_loss"] == pytest.approx(policy_loss, rel=1e-5)
         assert loss.item() == pytest.approx(policy_loss + 0.5 * logs["losses/value_loss"], 1e-5)
+
+
+def test_a2c_has_no_std_ratio_when_every_return_is_equal():
+    # FrozenLake before its first reward: std(G) = 0, and the ratio would divide by zero
+    agent = a2c.Agent(gym.spaces.Discrete(3), 2, 8)
+    _, logs = a2c.compute_loss(agent, torch.tensor([0, 1]), torch.tensor([0, 1]),
+                               torch.zeros(2), a2c.Args())  # fmt: skip
+    assert "charts/advantage_std_ratio" not in logs and logs["charts/return_to_go_std"] == 0
 
 
 def test_a2c_actor_loss_does_not_train_the_critic():
@@ -192,6 +205,11 @@ def test_collect_runs_exactly_the_asked_whole_episodes(num_envs):
                 assert all(batch["obs"][t, env] == 0 for t in starts)
         rewards = batch["rewards"]
         assert batch["episode_returns"].sum() == pytest.approx(rewards[valid].sum())
+        # each episode at the sample count when it ended: a distinct point, not a comb
+        end_steps = batch["episode_end_steps"]
+        assert end_steps.max() == valid.sum() and (end_steps >= batch["episode_lengths"]).all()
+        if num_envs == 1:
+            np.testing.assert_array_equal(end_steps, batch["episode_lengths"].cumsum())
         assert set(batch["episode_successes"]) <= {True, False}
 
 
@@ -217,36 +235,36 @@ def small_runs(request, tmp_path_factory):
     name = request.param
     runs = str(tmp_path_factory.mktemp(name))
     args = ["--total-episodes", "60", "--eval-episodes", "10", "--seed", "2", "--runs-dir", runs]
-    with ThreadPoolExecutor(2) as pool:
-        first, second = pool.map(
-            lambda extra: run_script(f"{name}.py", *args, *extra),
-            [["--save-model"], []],
-        )
+    first = run_in_process(f"{name}.py", *args, "--save-model")
+    second = run_in_process(f"{name}.py", *args)
     return name, first, second
 
 
 def test_script_end_to_end(small_runs):
     name, result, _ = small_runs
     summary = result.summary
-    expected = ["eval_mean_return", "eval_success_rate", "train_seconds", "env_steps", "run_dir"]
+    expected = ["eval_mean_return", "eval_success_rate", "eval_expected_return", "train_seconds",
+                "env_steps", "run_dir"]  # fmt: skip
     assert list(summary) == expected
     run_dir = summary["run_dir"]
     assert os.path.basename(run_dir).startswith(f"WindyGrid-v0__{name}__2__")
     scalars = read_scalars(run_dir)
     assert len(scalars["charts/episodic_return"]) == 60
     assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
-    assert scalars["charts/episodic_return"][-1][0] == summary["env_steps"]
+    episode_steps = [step for step, _ in scalars["charts/episodic_return"]]
+    assert episode_steps == sorted(episode_steps) and episode_steps[-1] == summary["env_steps"]
+    assert len(set(episode_steps)) > 40  # each episode where it ended, not 6 combs of 10
     assert len(scalars["losses/policy_loss"]) == len(scalars["losses/entropy"]) == 6
     assert scalars["charts/SPS"] and "charts/greedy_return" not in scalars
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 10 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
     assert scalars["eval/success_rate"][0][1] == pytest.approx(summary["eval_success_rate"])
+    assert all(v > 10 for _, v in scalars["charts/return_to_go_std"])  # the raw return
     if name == "a2c":
         assert len(scalars["losses/value_loss"]) == 6
-        stds = [v for _, v in scalars["charts/return_std"]]
-        assert stds == pytest.approx([1.0] * 6, abs=1e-4)  # the normalised return
-        assert len(scalars["charts/advantage_std"]) == 6
-        assert "first 50 updates: std(return) 1.000" in result.stdout
+        ratios = [v for _, v in scalars["charts/advantage_std_ratio"]]
+        assert len(ratios) == 6 and all(0 < v < 2 for v in ratios)
+        assert f"first 50 updates: std(G - V(s)) / std(G) = {np.mean(ratios):.3f}" in result.stdout
     else:
         assert "losses/value_loss" not in scalars
 
@@ -265,14 +283,61 @@ def test_saved_model_evaluates_again_without_training(small_runs, tmp_path):
     module = importlib.import_module(name)
     agent = module.Agent(gym.spaces.Discrete(100), 4, 128)
     agent.load_state_dict(torch.load(model))  # a plain state_dict
-    again = run_script(
+    again = run_in_process(
         f"{name}.py", "--load-model", model, "--eval-episodes", "10", "--seed", "2",
         "--runs-dir", str(tmp_path),
     )  # fmt: skip
     assert again.summary["env_steps"] == 0
     # the same seeded evaluation episodes as at the end of training
-    assert again.summary["eval_mean_return"] == first.summary["eval_mean_return"]
-    assert again.summary["eval_success_rate"] == first.summary["eval_success_rate"]
+    for key in ["eval_mean_return", "eval_success_rate", "eval_expected_return"]:
+        assert again.summary[key] == first.summary[key]
+    # a re-evaluation is named apart from the training runs of its seed
+    assert again.summary["run_dir"].endswith("-eval")
+    assert os.path.basename(again.summary["run_dir"]).startswith(f"WindyGrid-v0__{name}__2__")
+
+
+def independent_expected_return(probs: np.ndarray, horizon: int = 200) -> float:
+    """Policy evaluation on WindyGrid's P, written apart from the scripts' own code."""
+    model = gym.make("WindyGrid-v0").unwrapped.P
+    values = np.zeros(100)
+    for _ in range(horizon):
+        values = np.array([
+            sum(probs[s, a] * sum(p * (r + (0.0 if done else values[n]))
+                                  for p, n, r, done in model[s][a])
+                for a in range(4))
+            for s in range(100)
+        ])  # fmt: skip
+    return values[0]
+
+
+def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small_runs):
+    name, first, _ = small_runs
+    run_dir = first.summary["run_dir"]
+    module = importlib.import_module(name)
+    agent = module.Agent(gym.spaces.Discrete(100), 4, 128)
+    agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt")))
+    with torch.no_grad():
+        probs = agent.action_probs(torch.arange(100)).double().numpy()
+    greedy = np.eye(4)[probs.argmax(axis=1)]
+    exact = first.summary["eval_expected_return"]
+    independent = independent_expected_return(greedy)
+    own = module.exact_expected_return(gym.make("WindyGrid-v0"), 200, greedy)
+    assert own == pytest.approx(independent, abs=1e-6)
+    assert exact == pytest.approx(independent, abs=1e-4)  # printed with 4 decimals
+    scalars = read_scalars(run_dir)
+    assert scalars["eval/expected_return"][0][1] == pytest.approx(exact, abs=1e-4)
+    assert scalars["eval/expected_return_stochastic"][0][1] == pytest.approx(
+        independent_expected_return(probs), abs=1e-3
+    )
+    assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
+    # the noise-free learning curve: one point at each of the 6 progress reports
+    curve = scalars["charts/expected_return"]
+    assert len(curve) == 6 and curve[-1] == (first.summary["env_steps"], pytest.approx(exact))
+    # cumulative regret, one point per training episode, at the episode's end step
+    regret, returns = scalars["charts/regret"], scalars["charts/episodic_return"]
+    assert [step for step, _ in regret] == [step for step, _ in returns]
+    shortfall = np.cumsum([80.2079 - value for _, value in returns])
+    np.testing.assert_allclose([value for _, value in regret], shortfall, rtol=1e-4)
 
 
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
@@ -290,24 +355,110 @@ def test_runs_on_a_box_observation_env(name, tmp_path):
     assert 8 <= result.summary["eval_mean_return"] <= 500
 
 
+def bad_files(folder):
+    """Files a user may pass to --load-model by mistake, by what they are."""
+    files = {
+        "random bytes": os.urandom(2000),
+        "a text file": b"not a model\n",
+    }
+    paths = {}
+    for what, content in files.items():
+        paths[what] = folder / what.replace(" ", "_")
+        paths[what].write_bytes(content)
+    paths["a Q table"] = folder / "q_table.npy"
+    np.save(paths["a Q table"], np.zeros((100, 4)))
+    paths["a saved tensor"] = folder / "tensor.pt"
+    torch.save(torch.zeros(3), paths["a saved tensor"])
+    paths["a pickled module"] = folder / "module.pt"
+    torch.save(a2c.Agent(gym.spaces.Discrete(100), 4, 128), paths["a pickled module"])
+    paths["weights of another env"] = folder / "frozenlake.pt"
+    torch.save(
+        a2c.Agent(gym.spaces.Discrete(16), 4, 128).state_dict(), paths["weights of another env"]
+    )
+    return paths
+
+
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
 def test_bad_input_is_one_clear_line(name, tmp_path):
-    bad_model = tmp_path / "agent.pt"
-    torch.save(a2c.Agent(gym.spaces.Discrete(16), 4, 8).state_dict(), bad_model)
+    files = bad_files(tmp_path)
+    other = tmp_path / "other_script.pt"
+    other_module = reinforce if name == "a2c" else a2c
+    torch.save(other_module.Agent(gym.spaces.Discrete(100), 4, 128).state_dict(), other)
+    missing_package = "tabular/CliffWalking-v0"  # a jax env
     cases = [
         (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
         (["--env-id", "NoSuchEnv-v0"], ["cannot make environment"]),
         (["--num-envs", "0"], ["--num-envs"]),
         (["--episodes-per-batch", "0", "--gamma", "1.5"], ["--episodes-per-batch", "--gamma"]),
+        (["--seed", "-1"], ["--seed must be >= 0"]),
+        (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),
+        (["--gamma", "nan", "--max-grad-norm", "inf"], ["--gamma must be a finite", "--max-grad"]),
         (["--load-model", "missing.pt"], ["no such file", "missing.pt"]),
-        (["--load-model", str(bad_model)], ["cannot load", "agent.pt"]),
-    ]
+        (["--load-model", str(files["random bytes"])], ["cannot load", "not a state dict"]),
+        (["--load-model", str(files["a text file"])], ["cannot load", "not a state dict"]),
+        (["--load-model", str(files["a Q table"])], ["cannot load", "not a state dict"]),
+        (["--load-model", str(files["a saved tensor"])], ["it holds a Tensor"]),
+        (["--load-model", str(files["a pickled module"])], ["cannot load", "not a state dict"]),
+        (["--load-model", str(files["weights of another env"])],
+         ["trunk.0.weight has shape (128, 16) in the file and (128, 100) in this Agent"]),
+        (["--load-model", str(other)], ["weight critic."]),
+    ]  # fmt: skip
+    if importlib.util.find_spec("jax") is None:
+        cases.append((["--env-id", missing_package], ["needs the Python package 'jax'"]))
+    if name == "a2c":
+        cases.append((["--entropy-coef", "nan"], ["--entropy-coef must be a finite number"]))
     runs = tmp_path / "runs"
-    with ThreadPoolExecutor(2) as pool:
-        results = list(pool.map(
-            lambda case: run_script(f"{name}.py", *case[0], "--runs-dir", str(runs), check=False),
-            cases,
-        ))  # fmt: skip
-    for (_, fragments), result in zip(cases, results, strict=True):
+    for flags, fragments in cases:
+        result = run_in_process(f"{name}.py", *flags, "--runs-dir", str(runs), check=False)
         assert_user_error(result, *fragments)
     assert not runs.exists()  # a rejected run writes nothing
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_cuda_is_on_by_default_and_used_only_when_present(name):
+    assert importlib.import_module(name).Args().cuda is True
+
+
+def test_a2c_on_frozenlake_warns_of_nothing(tmp_path):
+    # every early return is 0: the std ratio once divided by zero and printed "-inf% smaller"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = run_in_process("a2c.py", "--env-id", "FrozenLake-v1", "--total-episodes", "20",
+                                "--eval-episodes", "5", "--runs-dir", str(tmp_path))  # fmt: skip
+    assert "inf" not in result.stdout and "nan" not in result.stdout
+    assert "eval_expected_return" in result.summary  # FrozenLake has P too
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_progress_follows_the_budget_that_ends_the_run(name, tmp_path):
+    result = run_in_process(
+        f"{name}.py", "--env-id", "CartPole-v1", "--num-envs", "4", "--episodes-per-batch", "4",
+        "--total-timesteps", "2000", "--eval-episodes", "2", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    assert len(progress) >= 8 and progress[-1].startswith("[100%]")
+    assert 2000 <= result.summary["env_steps"] < 2000 + 4 * 500
+
+
+def test_a_killed_run_keeps_its_scalars(tmp_path):
+    # A run far from its first progress report, killed with SIGKILL after its first seconds.
+    runs = tmp_path / "runs"
+    processes = [
+        subprocess.Popen(
+            [sys.executable, script, "--total-episodes", "10000000", "--runs-dir", str(runs)],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env=dict(os.environ, OMP_NUM_THREADS="1"),
+        )
+        for script in ["a2c.py", "qlearning_tabular.py"]
+    ]  # fmt: skip
+    deadline = time.monotonic() + 60
+    while len(list(runs.glob("*"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(8)  # training started; scalars are written at least every 5 s
+    for process in processes:
+        process.kill()
+        process.wait()
+    run_dirs = sorted(runs.iterdir())
+    assert len(run_dirs) == 2
+    for run_dir in run_dirs:
+        assert len(read_scalars(run_dir).get("charts/episodic_return", [])) > 10, run_dir.name
