@@ -2,17 +2,22 @@
 
 Runs each script's own command line once per (env, script, seed) in a subprocess, locally in
 `--workers` processes or as Ray tasks on a cluster (`--backend ray`), then runs
-`eval_stats.py` over exactly the runs it produced and prints the head-to-head table:
-IQM with its 95% interval, mean, success rate, exact expected return and training seconds.
+`eval_stats.py` over exactly the runs it produced and prints the head-to-head table: the exact
+expected return of the greedy policy (mean and range over seeds, on envs with a transition
+model), then the sampled IQM and mean with their 95% intervals, success rate and training
+seconds.
 
     python benchmark.py                                 # 3 scripts x 5 seeds on WindyGrid-v0
+    python benchmark.py --extra-args "--total-episodes 500"
     python benchmark.py --backend ray --ray-address ray://head:10001
 """
 
 import json
 import logging
 import os
+import re
 import shlex
+import socket
 import subprocess
 import sys
 import tempfile
@@ -20,11 +25,15 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
 ROOT = Path(__file__).resolve().parent
+# Python files of the repository root that are not algorithm scripts (they have no per-seed run).
+NOT_ALGORITHMS = ("envs.py", "eval_stats.py", "benchmark.py", "decision_transformer_eval.py")
+# Flags the sweep sets on every run's command line: --extra-args must not set them again.
+SWEEP_FLAGS = ("--seed", "--env-id", "--runs-dir")
 
 
 @dataclass
@@ -33,22 +42,31 @@ class Args:
     """the algorithm scripts to run"""
     env_ids: tuple[str, ...] = ("WindyGrid-v0",)
     """the environments to run every script on"""
-    seeds: tuple[int, ...] | None = None
-    """explicit seeds (default: --num-seeds seeds from --start-seed)"""
+    seeds: Annotated[
+        tuple[int, ...] | None,
+        tyro.conf.arg(
+            metavar="INT [INT ...]",
+            help_behavior_hint="(default: --num-seeds seeds from --start-seed)",
+        ),
+    ] = None
+    """explicit seeds"""
     num_seeds: int = 5
     """how many consecutive seeds to run"""
     start_seed: int = 0
     """the first of those seeds"""
     extra_args: str = ""
-    """arguments passed through to every run, e.g. "--total-episodes 500" """
+    """arguments for every run, e.g. "--total-episodes 500" (not --seed, --env-id, --runs-dir)"""
     runs_dir: str = "runs"
     """the folder that receives the run folders (and this sweep's logs and statistics)"""
     workers: int = os.cpu_count() or 1
     """runs at a time with the local backend"""
     backend: Literal["local", "ray"] = "local"
     """where the runs execute: local processes, or Ray tasks (one CPU each)"""
-    ray_address: str | None = None
-    """address of an existing Ray cluster, e.g. ray://head:10001 (default: start Ray locally)"""
+    ray_address: Annotated[
+        str | None,
+        tyro.conf.arg(metavar="ADDRESS", help_behavior_hint="(default: start Ray locally)"),
+    ] = None
+    """address of an existing Ray cluster, e.g. ray://head:10001"""
     stats_reps: int = 50_000
     """bootstrap resamples for the intervals"""
     dry_run: bool = False
@@ -67,14 +85,55 @@ class Job:
         return f"{self.env_id}__{Path(self.script).stem}__{self.seed}"
 
 
+def join_extra_args(argv: list[str]) -> list[str]:
+    """`--extra-args "--total-episodes 500"` as `--extra-args=--total-episodes 500`: tyro would
+    read a separate value that starts with `--` as a flag and report the value missing."""
+    joined, tokens = [], iter(argv)
+    for token in tokens:
+        value = next(tokens, None) if token in ("--extra-args", "--extra_args") else None
+        joined.append(token if value is None else f"{token}={value}")
+    return joined
+
+
+def parse_args(argv: list[str]) -> Args:
+    return tyro.cli(Args, args=join_extra_args(argv))
+
+
+def script_problem(script: str) -> str | None:
+    """Why `script` is not an algorithm script: a .py file of the repository root, with an
+    `Args` dataclass, that prints a summary line (None when it is one)."""
+    path = ROOT / script
+    if not path.is_file():
+        return f"no such script {script}"
+    text = path.read_text(errors="replace")
+    if (
+        path.resolve().parent != ROOT
+        or path.suffix != ".py"
+        or path.name in NOT_ALGORITHMS
+        or not re.search(r"^class Args\b", text, re.M)
+        or '"summary ' not in text
+    ):
+        return (
+            f"{script} is not an algorithm script (a .py file of the repository root with an "
+            "Args dataclass that prints a summary line)"
+        )
+    return None
+
+
 def check_args(args: Args) -> None:
-    missing = [s for s in args.scripts if not (ROOT / s).is_file()]
-    problems = [
+    problems = [f"--scripts: {p}" for p in map(script_problem, args.scripts) if p]
+    seeds = args.seeds or ()
+    repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})
+    problems += [
         message
         for bad, message in [
-            (bool(missing), f"--scripts: no such script {', '.join(missing)}"),
+            (not args.scripts, "--scripts needs at least one script"),
             (not args.env_ids, "--env-ids needs at least one environment"),
+            (args.seeds is not None and not args.seeds, "--seeds needs at least one seed"),
+            (any(seed < 0 for seed in seeds), "--seeds must all be >= 0"),
+            (bool(repeated), f"--seeds: {', '.join(map(str, repeated))} given more than once"),
             (args.seeds is None and args.num_seeds < 1, "--num-seeds must be at least 1"),
+            (args.start_seed < 0, "--start-seed must be >= 0"),
             (args.workers < 1, "--workers must be at least 1"),
             (args.stats_reps < 1, "--stats-reps must be at least 1"),
             (args.ray_address is not None and args.backend != "ray",
@@ -83,11 +142,33 @@ def check_args(args: Args) -> None:
         if bad
     ]  # fmt: skip
     try:
-        shlex.split(args.extra_args)
+        extra = shlex.split(args.extra_args)
     except ValueError as error:
         problems.append(f"--extra-args: {error}")
+    else:
+        # `--seed=5` and `--seed 5` alike; tyro also accepts underscores (`--env_id`).
+        owned = {t.split("=", 1)[0].replace("_", "-") for t in extra} & set(SWEEP_FLAGS)
+        if owned:
+            problems.append(
+                f"--extra-args must not set {', '.join(sorted(owned))}: the sweep sets them for "
+                "every run (use --seeds/--num-seeds, --env-ids, --runs-dir)"
+            )
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
+
+
+def check_runs_dir(runs_dir: str) -> None:
+    """One error line unless --runs-dir is a folder (created if need be) this process can write
+    in: checked before any run starts."""
+    if os.path.exists(runs_dir) and not os.path.isdir(runs_dir):
+        raise SystemExit(f"error: --runs-dir {runs_dir} is a file, not a folder")
+    try:
+        os.makedirs(runs_dir, exist_ok=True)
+        tempfile.TemporaryDirectory(dir=runs_dir).cleanup()
+    except OSError as error:
+        raise SystemExit(
+            f"error: --runs-dir {runs_dir}: cannot write there ({error.strerror or error})"
+        ) from None
 
 
 def plan(args: Args) -> list[Job]:
@@ -168,8 +249,34 @@ def local_backend(jobs: list[Job], args: Args):
                 yield futures[future], returncode, output, summary and summary.get("run_dir")
 
 
-def ray_backend(jobs: list[Job], args: Args):
-    """Yield (job, exit status, output, run folder) as Ray tasks finish."""
+def ray_excludes(runs_dir: str, root: Path = ROOT) -> list[str]:
+    """What Ray must not upload from the repository: its `excludes` are gitignore-style patterns
+    matched against paths relative to working_dir, so a runs folder inside the repository is
+    given as its anchored relative path (an absolute path would match nothing)."""
+    skip = [".git", ".venv", "runs", "__pycache__", ".pytest_cache", ".ruff_cache"]
+    runs, root = Path(runs_dir).resolve(), root.resolve()
+    if runs == root:  # run folders and sweep folders sit beside the scripts
+        skip += ["/*__*__*__*", "/_benchmark__*"]
+    elif runs.is_relative_to(root):
+        skip.append("/" + runs.relative_to(root).as_posix())
+    return skip
+
+
+def ray_address_problem(address: str | None, timeout: float = 5.0) -> str | None:
+    """Why nothing answers at a `ray://HOST:PORT` or `HOST:PORT` address (None when something
+    accepts a connection): ray.init would retry for about 30 s before its traceback."""
+    host, _, port = (address or "").removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return None  # None, "auto", "local": ray.init resolves those itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as error:
+        return f"nothing answers at --ray-address {address} ({error.strerror or error})"
+    return None
+
+
+def connect_ray(args: Args) -> None:
+    """Start or reach Ray, shipping this folder's code to the workers; one error line if not."""
     try:
         import ray
     except ImportError:
@@ -177,16 +284,31 @@ def ray_backend(jobs: list[Job], args: Args):
             "error: --backend ray needs Ray: pip install ray==2.60.0 "
             "('ray[client]==2.60.0' to reach a cluster through ray://)"
         ) from None
+    problem = ray_address_problem(args.ray_address)
+    if problem:
+        raise SystemExit(f"error: {problem}; start one with `ray start --head` or fix the address")
     # The workers get this folder's code; they may not share the driver's filesystem, so each
     # task sends its run folder back and the driver writes it under --runs-dir.
-    skip = [".git", ".venv", "runs", args.runs_dir, "__pycache__", ".pytest_cache", ".ruff_cache"]
-    runtime_env = {"working_dir": str(ROOT), "excludes": skip}
-    ray.init(
-        address=args.ray_address,
-        runtime_env=runtime_env,
-        log_to_driver=False,
-        logging_level=logging.WARNING,
-    )
+    runtime_env = {"working_dir": str(ROOT), "excludes": ray_excludes(args.runs_dir)}
+    try:
+        ray.init(
+            address=args.ray_address,
+            runtime_env=runtime_env,
+            log_to_driver=False,
+            logging_level=logging.WARNING,
+        )
+    except Exception as error:  # a refused handshake, a version mismatch, no resources
+        where = f" at {args.ray_address}" if args.ray_address else ""
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        raise SystemExit(
+            f"error: could not start Ray{where}: {type(error).__name__}: {first_line}"
+        ) from None
+
+
+def ray_backend(jobs: list[Job], args: Args):
+    """Yield (job, exit status, output, run folder) as Ray tasks finish (after connect_ray)."""
+    import ray
+
     try:
         task = ray.remote(num_cpus=1)(run_remote)
         refs = {task.remote(job.command): job for job in jobs}
@@ -201,36 +323,41 @@ def ray_backend(jobs: list[Job], args: Args):
 
 
 def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> str:
-    """The markdown table: eval_stats' intervals beside the runs' own summary figures."""
+    """The markdown table. The headline is the exact expected return of each run's greedy policy
+    (its summary's eval_expected_return: no sampling noise, so the spread is the seeds'); then
+    eval_stats' IQM and mean of the sampled evaluation returns with their intervals."""
 
-    def mean_of(key, rows):
+    def over_seeds(key, rows, spread=False):
         values = [float(row[key]) for row in rows if key in row]
-        return f"{sum(values) / len(values):.3f}" if values else "-"
+        if not values:
+            return "-"
+        mean = f"{sum(values) / len(values):.3f}"
+        return f"{mean} [{min(values):.3f}, {max(values):.3f}]" if spread else mean
+
+    def cell(metric):
+        if metric["ci_low"] is None:
+            return f"{metric['point']:.2f}"
+        return f"{metric['point']:.2f} [{metric['ci_low']:.2f}, {metric['ci_high']:.2f}]"
 
     lines = [
-        "| env | algorithm | runs | IQM [95% CI] | mean [95% CI] | success rate "
-        "| exact expected return | train seconds |",
+        "| env | algorithm | runs | exact expected return, mean [min, max] | IQM [95% CI] "
+        "| mean [95% CI] | success rate | train seconds |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for group in stats["groups"]:
         rows = summaries.get((group["env_id"], group["algorithm"]), [])
         iqm, mean = group["metrics"]["iqm"], group["metrics"]["mean"]
-
-        def cell(metric):
-            if metric["ci_low"] is None:
-                return f"{metric['point']:.2f}"
-            return f"{metric['point']:.2f} [{metric['ci_low']:.2f}, {metric['ci_high']:.2f}]"
-
         lines.append(
-            f"| {group['env_id']} | {group['algorithm']} | {group['n_runs']} | {cell(iqm)} "
-            f"| {cell(mean)} | {mean_of('eval_success_rate', rows)} "
-            f"| {mean_of('eval_expected_return', rows)} | {mean_of('train_seconds', rows)} |"
+            f"| {group['env_id']} | {group['algorithm']} | {group['n_runs']} "
+            f"| {over_seeds('eval_expected_return', rows, spread=True)} | {cell(iqm)} "
+            f"| {cell(mean)} | {over_seeds('eval_success_rate', rows)} "
+            f"| {over_seeds('train_seconds', rows)} |"
         )
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_args(sys.argv[1:])
     check_args(args)
     args.runs_dir = os.path.abspath(args.runs_dir)  # the runs execute from the repository root
     jobs = plan(args)
@@ -238,12 +365,15 @@ if __name__ == "__main__":
         for job in jobs:
             print(shlex.join(["python", *job.command, "--runs-dir", args.runs_dir]))
         raise SystemExit(0)
+    check_runs_dir(args.runs_dir)
+    if args.backend == "ray":
+        connect_ray(args)  # before the sweep folder: a failed start leaves nothing behind
+    backend = local_backend if args.backend == "local" else ray_backend
 
     sweep_dir = Path(args.runs_dir) / f"_benchmark__{int(time.time())}"
     while sweep_dir.exists():
         sweep_dir = sweep_dir.with_name(sweep_dir.name + "_")
     (sweep_dir / "logs").mkdir(parents=True)
-    backend = local_backend if args.backend == "local" else ray_backend
     print(f"{len(jobs)} runs, {args.backend} backend; logs in {sweep_dir / 'logs'}")
 
     started = time.perf_counter()
@@ -286,7 +416,8 @@ if __name__ == "__main__":
             failures.append((job, result.returncode, stats_log, result.stdout + result.stderr))
     for job, returncode, log, output in failures:
         tail = "\n    ".join(output.strip().splitlines()[-5:])
-        print(f"\nFAILED (exit {returncode}): python {shlex.join(job.command)}\n  log: {log}")
+        status = f"exit {returncode}" if returncode else "exit 0 without a summary line"
+        print(f"\nFAILED ({status}): python {shlex.join(job.command)}\n  log: {log}")
         print(f"    {tail}")
     print(
         f"\n{len(run_dirs)} of {len(jobs)} runs finished in {time.perf_counter() - started:.0f} s"

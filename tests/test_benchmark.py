@@ -1,12 +1,16 @@
-"""benchmark.py: command expansion, a small sweep, failures, and the Ray backend."""
+"""benchmark.py: command expansion, bad input, a small sweep, failures, and the Ray backend."""
 
+import dataclasses
 import os
 import re
 import sys
 from pathlib import Path
 
 import pytest
-from scripttools import ROOT, read_scalars, run_script
+import tyro
+from scripttools import ROOT, assert_user_error, read_scalars, run_script
+
+import benchmark
 
 TINY = "--total-episodes 30 --eval-episodes 5"
 
@@ -38,6 +42,156 @@ def test_default_seeds_and_bad_flags(tmp_path):
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
     assert bad.stderr.strip().startswith("error:") and "nope.py" in bad.stderr
     assert "--workers" in bad.stderr
+
+
+BAD_ARGS = [
+    (["--scripts", "envs.py"], "--scripts: envs.py is not an algorithm script"),
+    (["--scripts", "eval_stats.py"], "eval_stats.py is not an algorithm script"),
+    (["--scripts", "decision_transformer_eval.py"], "is not an algorithm script"),
+    (["--scripts", "README.md"], "README.md is not an algorithm script"),
+    (["--scripts", "tests/test_benchmark.py"], "is not an algorithm script"),
+    (["--scripts", "nope.py"], "--scripts: no such script nope.py"),
+    (["--scripts"], "--scripts needs at least one script"),
+    (["--seeds"], "--seeds needs at least one seed"),
+    (["--seeds", "3", "1", "3"], "--seeds: 3 given more than once"),
+    (["--seeds", "-1"], "--seeds must all be >= 0"),
+    (["--start-seed", "-2"], "--start-seed must be >= 0"),
+    (["--num-seeds", "0"], "--num-seeds must be at least 1"),
+    (["--extra-args=--seed 5 --total-episodes 30"], "--extra-args must not set --seed"),
+    (["--extra-args=--seed=5"], "--extra-args must not set --seed"),
+    (["--extra-args=--env-id CartPole-v1"], "--extra-args must not set --env-id"),
+    (["--extra-args=--env_id=CartPole-v1"], "--extra-args must not set --env-id"),
+    (["--extra-args=--runs-dir elsewhere"], "--extra-args must not set --runs-dir"),
+    (["--extra-args=--exp-name 'unclosed"], "--extra-args: No closing quotation"),
+    (["--workers", "0"], "--workers must be at least 1"),
+    (["--ray-address", "ray://head:10001"], "--ray-address needs --backend ray"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD_ARGS)
+def test_bad_arguments_are_one_error_line(argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.check_args(tyro.cli(benchmark.Args, args=argv))
+    text = str(exit_info.value)
+    assert text.startswith("error: ") and "\n" not in text and message in text
+
+
+def test_extra_args_with_a_space(tmp_path):
+    args = benchmark.parse_args(["--extra-args", "--total-episodes 500", "--seeds", "2"])
+    assert args.extra_args == "--total-episodes 500" and args.seeds == (2,)
+    assert benchmark.parse_args(["--extra-args=--total-episodes 5"]).extra_args == (
+        "--total-episodes 5"
+    )
+    benchmark.check_args(args)
+    # The way a user types it, through the real command line.
+    result = run_script(
+        "benchmark.py", "--dry-run", "--scripts", "a2c.py", "--seeds", "2",
+        "--extra-args", "--total-episodes 500", "--runs-dir", str(tmp_path), check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == [
+        "python", "a2c.py", "--env-id", "WindyGrid-v0", "--seed", "2", "--total-episodes", "500",
+        "--runs-dir", str(tmp_path),
+    ]  # fmt: skip
+
+
+def test_unusable_runs_dir_is_one_error_line(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    cases = [(a_file, "is a file, not a folder"), (a_file / "sub", "Not a directory")]
+    if os.path.isdir("/proc/self"):  # Linux: nothing can be created in /proc, even by root
+        cases.append((Path("/proc/benchmark-runs"), "cannot write there"))
+    for runs_dir, message in cases:
+        with pytest.raises(SystemExit, match=f"^error: --runs-dir {runs_dir}.*{message}"):
+            benchmark.check_runs_dir(str(runs_dir))
+    benchmark.check_runs_dir(str(tmp_path / "new" / "runs"))  # created
+    assert (tmp_path / "new" / "runs").is_dir() and not os.listdir(tmp_path / "new" / "runs")
+    result = run_script("benchmark.py", "--runs-dir", str(a_file), check=False)
+    assert_user_error(result, "--runs-dir", "is a file")
+
+
+def test_unreachable_ray_cluster_fails_fast_and_leaves_nothing(tmp_path):
+    # Nothing listens on port 1: one line, and no empty sweep folder in --runs-dir.
+    result = run_script(
+        "benchmark.py", "--backend", "ray", "--ray-address", "ray://127.0.0.1:1",
+        f"--extra-args={TINY}", "--runs-dir", str(tmp_path), check=False,
+    )  # fmt: skip
+    assert_user_error(result, "nothing answers at --ray-address ray://127.0.0.1:1")
+    assert not os.listdir(tmp_path)
+    assert benchmark.ray_address_problem("127.0.0.1:1") is not None
+    for address in [None, "auto", "local"]:  # ray.init resolves these itself
+        assert benchmark.ray_address_problem(address) is None
+
+
+def test_ray_excludes_the_runs_folder_relative_to_the_repository(tmp_path):
+    inside = benchmark.ray_excludes(str(ROOT / "results" / "sweep1"))
+    assert "/results/sweep1" in inside
+    assert not any(str(ROOT) in pattern for pattern in inside)  # Ray would match nothing
+    outside = benchmark.ray_excludes(str(tmp_path))  # not in the upload at all
+    assert outside == [p for p in inside if p != "/results/sweep1"]
+    at_root = benchmark.ray_excludes(str(ROOT))
+    try:  # Ray's own matcher, as it filters the working_dir upload
+        from ray._private.runtime_env.packaging import _get_excludes
+    except ImportError:
+        return
+    for excludes, path, excluded in [
+        (inside, ROOT / "results" / "sweep1" / "WindyGrid-v0__a2c__0__1" / "events", True),
+        (inside, ROOT / "results" / "sweep1", True),
+        (inside, ROOT / "results" / "notes.md", False),
+        (inside, ROOT / "a2c.py", False),
+        (outside, ROOT / "runs" / "WindyGrid-v0__a2c__0__1" / "events", True),
+        (outside, ROOT / "tests" / "test_benchmark.py", False),
+        (at_root, ROOT / "WindyGrid-v0__a2c__0__1" / "events", True),
+        (at_root, ROOT / "_benchmark__1" / "logs" / "x.log", True),
+        (at_root, ROOT / "envs.py", False),
+    ]:
+        assert _get_excludes(ROOT, excludes)(path) == excluded, (excludes, path)
+
+
+def test_head_to_head_leads_with_the_exact_expected_return():
+    def metric(point, low, high):
+        return {"point": point, "ci_low": low, "ci_high": high}
+
+    stats = {
+        "groups": [
+            {"env_id": "WindyGrid-v0", "algorithm": "a2c", "n_runs": 3,
+             "metrics": {"iqm": metric(80.1, 79.0, 81.0), "mean": metric(79.5, 78.0, 80.5)}},
+            {"env_id": "CartPole-v1", "algorithm": "a2c", "n_runs": 1,
+             "metrics": {"iqm": metric(500.0, None, None), "mean": metric(500.0, None, None)}},
+        ]
+    }  # fmt: skip
+    summaries = {
+        ("WindyGrid-v0", "a2c"): [
+            {"eval_expected_return": "79.0", "eval_success_rate": "1.0", "train_seconds": "2.0"},
+            {"eval_expected_return": "81.0", "eval_success_rate": "0.5", "train_seconds": "4.0"},
+            {"eval_expected_return": "80.5", "eval_success_rate": "0.0", "train_seconds": "3.0"},
+        ],
+        ("CartPole-v1", "a2c"): [{"train_seconds": "10.0"}],
+    }
+    header, rule, windy, cartpole = benchmark.head_to_head(stats, summaries).splitlines()
+    columns = [c.strip() for c in header.strip("|").split("|")]
+    assert columns[:5] == [
+        "env", "algorithm", "runs", "exact expected return, mean [min, max]", "IQM [95% CI]"
+    ]  # fmt: skip
+    assert columns[5:] == ["mean [95% CI]", "success rate", "train seconds"]
+    assert rule.count("|---") == len(columns)
+    cells = [c.strip() for c in windy.strip("|").split("|")]
+    assert cells == [
+        "WindyGrid-v0", "a2c", "3", "80.167 [79.000, 81.000]", "80.10 [79.00, 81.00]",
+        "79.50 [78.00, 80.50]", "0.500", "3.000",
+    ]  # fmt: skip
+    cells = [c.strip() for c in cartpole.strip("|").split("|")]
+    assert cells == ["CartPole-v1", "a2c", "1", "-", "500.00", "500.00", "-", "10.000"]
+
+
+def test_help_prints_each_default_once(capsys):
+    with pytest.raises(SystemExit):
+        tyro.cli(benchmark.Args, args=["--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text
+    assert text.count("(default:") == len(dataclasses.fields(benchmark.Args))
+    assert "(default: start Ray locally)" in text
+    assert "(default: --num-seeds seeds from" in text
 
 
 def completed_runs(runs_dir: Path) -> dict[str, Path]:
