@@ -1,14 +1,41 @@
-"""Honest multi-seed reporting from TensorBoard run logs (Agarwal et al. 2021).
+"""Honest multi-seed reporting from RL run logs or score tables (Agarwal et al. 2021).
 
-Reads every run folder `{env_id}__{exp_name}__{seed}__{time}` below the given folders, scores
-each run (mean of its `eval/episodic_return`, else of its last `--last-n` training returns),
-and reports per task and algorithm, and across tasks on normalised scores: the interquartile
-mean (IQM), mean, median and optimality gap with 95% stratified percentile bootstrap
-confidence intervals, the probability of improvement between algorithms, performance
-profiles and learning curves. The definitions are rliable's, computed here with numpy: runs
-are resampled within each task, all reps at once, from counts rather than copies.
+Per task and algorithm, and across tasks on normalised scores: the interquartile mean (IQM),
+mean, median and optimality gap with 95% stratified percentile bootstrap intervals, the
+probability of improvement between algorithms, performance profiles and learning curves.
+rliable's definitions, computed with numpy (runs resampled within each task, from counts).
 
-    python eval_stats.py runs/ --reps 50000 --seed 1
+Inputs: folders, searched recursively (symlinks followed), and CSV score tables:
+  CleanRL, this project  {env_id}__{exp_name}__{seed}__{time}/; re-evaluations (--load-model,
+                         ...__{time}-eval/) are skipped unless --include-eval-runs
+  Stable-Baselines3      {tensorboard_log}/{tb_log_name}_{n}/: env id = the tensorboard_log
+                         folder's name (or --env-id), algorithm = tb_log_name, seed = n
+  any other layout       --pattern, a regex with groups env_id, algorithm and seed over the
+                         path below the folder given (--env-id / --algorithm can stand in)
+  a score table          a .csv with columns env_id, algorithm, seed, score
+
+Scores: --tag names the scalar (default eval/episodic_return; a run without it, killed or
+partial, falls back to charts/episodic_return and is named in the report); --score turns a
+run's values of it into one number:
+  last-eval  mean of the values logged at the tag's last step: the final evaluation
+  mean       mean of all values
+  last-n     mean of the last --last-n values
+  max        the largest value
+  auto       mean for eval/episodic_return (this project logs one block of evaluation
+             episodes), last-n for charts/episodic_return, last-eval for any other tag
+
+Normalised score = 100 * (score - random) / (expert - random), by env id whatever the tag
+(built in: WindyGrid-v0, CartPole-v1, Hopper-v5; --random-score / --expert-score add more).
+
+Output: stats.json, scores.csv and the plots in --out; by default _stats in the deepest folder
+holding every input, or beside the run folder when that is a run: never inside a run.
+
+    python eval_stats.py runs/                                  # this project
+    python eval_stats.py runs/ --tag charts/expected_return     # exact return, last report
+    python eval_stats.py sb3_logs/ --tag eval/mean_reward       # SB3 EvalCallback, final mean
+    python eval_stats.py sb3_logs/ --tag rollout/ep_rew_mean    # SB3 without an evaluation
+    python eval_stats.py cleanrl/runs/ --tag charts/episodic_return --last-n 20   # CleanRL
+    python eval_stats.py scores.csv                             # a table of scores
 """
 
 import csv
@@ -20,9 +47,10 @@ import struct
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
+from typing import Annotated, Literal
 
+import crc32c
 import matplotlib
 import numpy as np
 import tyro
@@ -34,28 +62,50 @@ from tensorboard.util import tensor_util
 
 @dataclass
 class Args:
-    runs_dirs: tyro.conf.Positional[tuple[str, ...]] = ("runs",)
-    """folders searched (recursively) for run folders named ENV__EXP__SEED__TIME"""
-    out: str | None = None
-    """folder for stats.json, scores.csv and the plots (None: _stats inside the first folder)"""
-    tag: str | None = None
-    """scalar to score instead (eval/* tags: mean of all values, others: of the last --last-n)"""
+    inputs: Annotated[
+        tuple[str, ...],
+        tyro.conf.Positional,
+        tyro.conf.arg(metavar="[FOLDER|CSV ...]", help_behavior_hint="(default: runs)"),
+    ] = ("runs",)
+    """folders searched (recursively, symlinks followed) for runs, and CSV score tables"""
+    out: Annotated[str | None, tyro.conf.arg(metavar="FOLDER", help_behavior_hint="")] = None
+    """folder for stats.json, scores.csv and the plots (default: see above)"""
+    pattern: Annotated[str | None, tyro.conf.arg(metavar="REGEX", help_behavior_hint="")] = None
+    """regex over each folder's path below the folder given, groups env_id, algorithm, seed"""
+    env_id: Annotated[str | None, tyro.conf.arg(metavar="ENV", help_behavior_hint="")] = None
+    """env id of every run, instead of the one its folder names"""
+    algorithm: Annotated[str | None, tyro.conf.arg(metavar="NAME", help_behavior_hint="")] = None
+    """algorithm of every run, instead of the one in its folder name"""
+    tag: Annotated[str | None, tyro.conf.arg(metavar="TAG", help_behavior_hint="")] = None
+    """TensorBoard scalar to score (see above)"""
+    score: Literal["auto", "last-eval", "mean", "last-n", "max"] = "auto"
+    """how a run's values of the tag become its score (see above)"""
     last_n: int = 100
-    """training episodes averaged when a run has no eval/episodic_return, or for a non-eval --tag"""
+    """values averaged by --score last-n"""
+    include_eval_runs: bool = False
+    """also score re-evaluation runs (`...-eval` folders, written by --load-model)"""
     reps: int = 50_000
     """bootstrap resamples per confidence interval"""
     seed: int = 1
     """seed of the bootstrap: same seed, same intervals"""
-    random_score: tuple[str, ...] = ()
-    """random-policy reference scores as ENV=VALUE (override or add to the built-in ones)"""
-    expert_score: tuple[str, ...] = ()
-    """expert reference scores as ENV=VALUE (override or add to the built-in ones)"""
+    random_score: Annotated[
+        tuple[str, ...], tyro.conf.arg(metavar="ENV=VALUE ...", help_behavior_hint="")
+    ] = ()
+    """random-policy reference scores (override or add to the built-in ones, by env id)"""
+    expert_score: Annotated[
+        tuple[str, ...], tyro.conf.arg(metavar="ENV=VALUE ...", help_behavior_hint="")
+    ] = ()
+    """expert reference scores (override or add to the built-in ones, by env id)"""
+    tau: Annotated[
+        tuple[float, float] | None, tyro.conf.arg(metavar="LOW HIGH", help_behavior_hint="")
+    ] = None
+    """normalised-score range of the performance profile (default: the runs' range, padded)"""
     plots: bool = True
     """write the PNG plots (--no-plots skips them)"""
 
 
-# Normalisation references (random, expert) in raw return. Normalised = 100 * (x - random) /
-# (expert - random), so 0 is a uniform random policy and 100 the expert.
+# Normalisation references (random, expert) in raw return, by env id. Normalised = 100 * (x -
+# random) / (expert - random), so 0 is a uniform random policy and 100 the expert.
 BUILTIN_REFERENCES = {
     # Exact expected returns of the uniform random and the optimal policy, by value iteration
     # on the known transition model of envs.py.
@@ -78,57 +128,182 @@ METRIC_LABELS = {
     "optimality_gap": "optimality gap",
 }
 CONFIDENCE = 0.95
-# Bands drawn in plots (profiles, learning curves) need fewer reps than the reported
-# intervals; rliable uses 2,000 for profiles. Curve bands hold reps x seeds x points counts.
+# Bands drawn in plots need fewer reps than the reported intervals: rliable uses 2,000 for
+# profiles. Curve bands cost reps x seeds x points each, and 500 reps place a 2.5% quantile
+# within about 0.7 percentage points of its level: finer than a plot shows.
 BAND_REPS = 2_000
+CURVE_REPS = 500
 REPS_BLOCK = 2_500
 SMOOTH_EPISODES = 50
-STEP_POINTS = 100
-FRACTION_POINTS = 200
+CURVE_POINTS = 100
 PROFILE_POINTS = 101
-RUN_NAME = re.compile(r"^(?P<env_id>.+?)__(?P<algorithm>.+)__(?P<seed>-?\d+)__(?P<time>\d+)$")
+FEW_RUNS = 3
+CSV_COLUMNS = ("env_id", "algorithm", "seed", "score")
 EVENT_FILE_PREFIX = "events.out.tfevents."
+# CleanRL's run folder; a --load-model re-evaluation adds "-eval" to it.
+CLEANRL_NAME = re.compile(
+    r"^(?P<env_id>.+?)__(?P<algorithm>.+)__(?P<seed>-?\d+)__(?P<time>\d+)(?P<eval>-eval)?$"
+)
+# SB3's `{tb_log_name}_{n}` below `tensorboard_log`; n counts runs of that name (1, 2, ...).
+SB3_NAME = re.compile(r"^(?P<algorithm>.+)_(?P<seed>\d+)$")
 
 
 # ---------------------------------------------------------------------------------------
-# Reading event files. TensorBoard's own loader checks each record's CRC-32C byte by byte in
-# Python (about 80 us a record) and its accumulator keeps a reservoir sample; this reader walks
-# the TFRecord framing once, checks every checksum vectorised across records, and keeps every
-# scalar. A record is: uint64 length, masked CRC of the length, payload, masked CRC of payload.
+# Finding runs. A run folder is named after CleanRL's layout (its subfolders belong to it),
+# or holds event files and is named after SB3's layout, or matches --pattern.
+
+
+@dataclass
+class RunFolder:
+    path: Path
+    env_id: str
+    algorithm: str
+    seed: int
+    reevaluation: bool
+
+
+def holds_event_files(folder: Path) -> bool:
+    try:
+        return any(name.startswith(EVENT_FILE_PREFIX) for name in os.listdir(folder))
+    except OSError:
+        return False
+
+
+def outside_runs(folder: Path) -> Path:
+    """The folder itself, or the parent of the outermost run folder that holds it."""
+    for ancestor in [folder, *folder.parents]:
+        if CLEANRL_NAME.match(ancestor.name) or holds_event_files(ancestor):
+            folder = ancestor.parent
+    return folder
+
+
+def default_out(inputs: Sequence[str]) -> Path:
+    folders = [
+        os.path.abspath(p if os.path.isdir(p) else os.path.dirname(p) or ".") for p in inputs
+    ]
+    return outside_runs(Path(os.path.commonpath(folders))) / "_stats"
+
+
+def check_out(out_dir: Path) -> None:
+    """Refuse an --out that cannot be a statistics folder, before any work is done."""
+    existing = next(p for p in [out_dir, *out_dir.parents] if p.exists())
+    if not existing.is_dir():
+        raise SystemExit(f"error: --out {out_dir}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise SystemExit(f"error: --out {out_dir}: {existing} is not writable")
+    if outside_runs(out_dir.absolute()) != out_dir.absolute():
+        raise SystemExit(f"error: --out {out_dir} is inside a run folder: choose one beside it")
+
+
+def compile_pattern(pattern: str, env_id: str | None, algorithm: str | None) -> re.Pattern:
+    try:
+        regex = re.compile(pattern)
+    except re.error as error:
+        raise SystemExit(f"error: --pattern is not a regular expression: {error}") from None
+    given = {"env_id": env_id, "algorithm": algorithm, "seed": None}
+    missing = [name for name, value in given.items() if not value and name not in regex.groupindex]
+    if missing:
+        groups = ", ".join(f"(?P<{name}>...)" for name in missing)
+        raise SystemExit(
+            f"error: --pattern has no named group {groups} (--env-id / --algorithm can stand in)"
+        )
+    return regex
+
+
+def identify(path: Path, root: Path, pattern: re.Pattern | None) -> dict | None:
+    """env_id, algorithm, seed (and whether a re-evaluation) from a folder's path, or None."""
+    if pattern is not None:
+        relative = path.relative_to(root).as_posix() if path != root else path.name
+        match = pattern.fullmatch(relative)
+        return None if match is None else {**match.groupdict(), "reevaluation": False}
+    match = CLEANRL_NAME.match(path.name)
+    if match:
+        return {**match.groupdict(), "reevaluation": match["eval"] is not None}
+    match = SB3_NAME.match(path.name)
+    if match and holds_event_files(path):
+        return {**match.groupdict(), "env_id": path.absolute().parent.name, "reevaluation": False}
+    return None
+
+
+def find_runs(
+    folders: Sequence[str],
+    out_dir: Path,
+    pattern: re.Pattern | None = None,
+    env_id: str | None = None,
+    algorithm: str | None = None,
+) -> list[RunFolder]:
+    """Run folders below the given folders (a folder may itself be a run), out_dir excluded.
+
+    Symlinked folders are followed; each real folder is visited once, so a link loop ends.
+    """
+    found: dict[str, RunFolder] = {}
+    out_real = os.path.realpath(out_dir)
+    for folder in folders:
+        root = Path(folder)
+        visited = set()
+        for here, subfolders, _ in os.walk(root, followlinks=True):
+            path, real = Path(here), os.path.realpath(here)
+            if real in visited or real == out_real:
+                subfolders.clear()
+                continue
+            visited.add(real)
+            names = identify(path, root, pattern)
+            if names is None:
+                continue
+            subfolders.clear()  # a run's subfolders belong to it (add_hparams writes one)
+            try:
+                seed = int(names["seed"])
+            except ValueError:
+                raise SystemExit(
+                    f"error: --pattern: the seed of {path} is {names['seed']!r}, not an integer"
+                ) from None
+            found.setdefault(  # a folder given twice, or reached twice, counts once
+                real,
+                RunFolder(
+                    path,
+                    env_id or names["env_id"],
+                    algorithm or names["algorithm"],
+                    seed,
+                    names["reevaluation"],
+                ),
+            )
+    if not found:
+        layouts = "--pattern" if pattern else "ENV__EXP__SEED__TIME (CleanRL) or NAME_N (SB3)"
+        raise SystemExit(f"error: no run folders matching {layouts} in {', '.join(folders)}")
+    return sorted(found.values(), key=lambda run: str(run.path))
+
+
+def split_inputs(inputs: Sequence[str]) -> tuple[list[str], list[Path]]:
+    """Folders to search and CSV score tables; one error line for anything else."""
+    folders, tables = [], []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            folders.append(item)
+        elif path.is_file() and path.suffix.lower() == ".csv":
+            tables.append(path)
+        elif path.exists():
+            raise SystemExit(f"error: {item} is neither a runs folder nor a .csv score table")
+        else:
+            raise SystemExit(f"error: {item} does not exist")
+    return folders, tables
+
+
+# ---------------------------------------------------------------------------------------
+# Reading event files. TensorBoard's own loader checks each record's CRC-32C in pure Python
+# and its accumulator keeps a reservoir sample; this reader checks every record with the
+# crc32c package (C) and keeps every scalar. A TFRecord is: uint64 length, masked CRC-32C of
+# the length, payload, masked CRC-32C of the payload.
 
 
 class CorruptEventFile(ValueError):
     """An event file whose bytes fail a checksum or do not decode."""
 
 
-@cache
-def crc32c_table() -> np.ndarray:
-    """Byte table of CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), as TFRecord uses."""
-    table = np.arange(256, dtype=np.uint32)
-    for _ in range(8):
-        table = np.where(table & 1, (table >> 1) ^ np.uint32(0x82F63B78), table >> 1)
-    return table
-
-
-def masked_crc32c(rows: np.ndarray) -> np.ndarray:
-    """TFRecord's masked CRC-32C of every row of a (k, length) uint8 matrix at once."""
-    table = crc32c_table()
-    crc = np.full(len(rows), 0xFFFFFFFF, dtype=np.uint32)
-    for column in np.ascontiguousarray(rows.T):
-        crc = table[(crc ^ column) & 0xFF] ^ (crc >> 8)
-    crc ^= 0xFFFFFFFF
-    return ((crc >> 15) | (crc << 17)) + np.uint32(0xA282EAD8)  # uint32 arithmetic wraps
-
-
-def check_crcs(path: Path, data: np.ndarray, starts: np.ndarray, length: int, what: str) -> None:
-    """Raise CorruptEventFile unless the `length` bytes at each start match the CRC after them."""
-    span = starts[:, None] + np.arange(length)
-    stored = data[starts[:, None] + length + np.arange(4)].copy().view("<u4")[:, 0]
-    bad = np.flatnonzero(masked_crc32c(data[span]) != stored)
-    if len(bad):
-        raise CorruptEventFile(
-            f"{path.name}: the {what} at byte {starts[bad[0]]} fails its checksum"
-        )
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC-32C (Castagnoli)."""
+    crc = crc32c.crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
 
 def read_event_records(path: Path) -> tuple[list[bytes], bool]:
@@ -138,28 +313,23 @@ def read_event_records(path: Path) -> tuple[list[bytes], bool]:
     error. A checksum that fails anywhere else raises CorruptEventFile.
     """
     buffer = path.read_bytes()
-    starts, lengths = [], []
-    position = 0
+    view = memoryview(buffer)
+    payloads, position = [], 0
     while len(buffer) - position >= 12:
-        starts.append(position)
-        lengths.append(struct.unpack_from("<Q", buffer, position)[0])
-        position += 16 + lengths[-1]
-    data = np.frombuffer(buffer, dtype=np.uint8)
-    # Check the length fields first: the walk above trusted them, and a garbage length is the
-    # usual sign of a file that is not an event file at all.
-    check_crcs(path, data, np.array(starts, dtype=np.int64), 8, "record length")
-    complete = [s + 16 + n <= len(buffer) for s, n in zip(starts, lengths, strict=True)]
-    truncated = position != len(buffer)
-    if starts and not complete[-1]:
-        starts, lengths = starts[:-1], lengths[:-1]
-    starts_array, lengths_array = np.array(starts, dtype=np.int64), np.array(lengths)
-    # Records with the same payload length are checked together (scalar events mostly share
-    # a few lengths), so the byte loop in masked_crc32c runs over columns, not records.
-    for length in np.unique(lengths_array):
-        selected = starts_array[lengths_array == length] + 12
-        check_crcs(path, data, selected, int(length), "record")
-    payloads = [buffer[s + 12 : s + 12 + n] for s, n in zip(starts, lengths, strict=True)]
-    return payloads, truncated
+        length, length_crc = struct.unpack_from("<QI", buffer, position)
+        # A garbage length is the usual sign of a file that is not an event file at all.
+        if masked_crc32c(view[position : position + 8]) != length_crc:
+            raise CorruptEventFile(
+                f"{path.name}: the record length at byte {position} fails its checksum"
+            )
+        end = position + 12 + length
+        if end + 4 > len(buffer):
+            break
+        if masked_crc32c(view[position + 12 : end]) != struct.unpack_from("<I", buffer, end)[0]:
+            raise CorruptEventFile(f"{path.name}: the record at byte {position} fails its checksum")
+        payloads.append(buffer[position + 12 : end])
+        position = end + 4
+    return payloads, position != len(buffer)
 
 
 def scalar_value(value) -> float | None:
@@ -174,8 +344,8 @@ def scalar_value(value) -> float | None:
     return None  # images, histograms, text
 
 
-def read_run_scalars(run_dir: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
-    """Every scalar of a run as tag -> (steps, values) ordered by step, and notes on the files.
+def read_run_scalars(run_dir: Path, notes: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every scalar of a run as tag -> (steps, values) ordered by step; notes on cut files.
 
     Only event files directly in the run folder are read: SummaryWriter.add_hparams writes a
     subfolder that repeats the run's metrics.
@@ -185,7 +355,6 @@ def read_run_scalars(run_dir: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndar
         raise LookupError(f"no {EVENT_FILE_PREFIX}* file")
     steps: dict[str, list[int]] = {}
     values: dict[str, list[float]] = {}
-    notes = []
     for path in files:
         payloads, truncated = read_event_records(path)
         if truncated:
@@ -208,29 +377,7 @@ def read_run_scalars(run_dir: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndar
         # A stable sort keeps the logged order of equal steps (a resumed run's files in order).
         order = np.argsort(np.array(tag_steps), kind="stable")
         scalars[tag] = (np.array(tag_steps)[order], np.array(values[tag], dtype=np.float64)[order])
-    return scalars, notes
-
-
-def find_run_dirs(folders: Sequence[str], out_dir: Path) -> list[Path]:
-    """Run folders below the given folders (a folder may itself be a run), out_dir excluded."""
-    found = {}
-    out_resolved = out_dir.resolve()
-    for folder in folders:
-        root = Path(folder)
-        if not root.is_dir():
-            raise SystemExit(f"error: runs folder {folder} does not exist or is not a folder")
-        for here, subfolders, _ in os.walk(root):
-            path = Path(here)
-            if path.resolve() == out_resolved:
-                subfolders.clear()
-            elif RUN_NAME.match(path.name):
-                subfolders.clear()  # a run's subfolders belong to it
-                found.setdefault(path.resolve(), path)  # a folder given twice counts once
-    if not found:
-        raise SystemExit(
-            f"error: no run folders named ENV__EXP__SEED__TIME in {', '.join(folders)}"
-        )
-    return sorted(found.values())
+    return scalars
 
 
 # ---------------------------------------------------------------------------------------
@@ -242,72 +389,153 @@ class ScoredRun:
     env_id: str
     algorithm: str
     seed: int
-    run_dir: Path
+    origin: str
+    """the run folder, or the score table and its line"""
     score: float
-    source: str
+    tag: str
     """the tag the score came from"""
-    success_rate: float | None
-    curve: tuple[np.ndarray, np.ndarray] | None
-    """(steps, returns) of the training curve, for learning-curve plots"""
+    success_rate: float | None = None
+    curve: tuple[np.ndarray, np.ndarray] | None = None
+    """(steps, values) of the learning curve"""
+    curve_tag: str = TRAIN_TAG
 
 
-def run_score(scalars: dict, tag: str | None, last_n: int) -> tuple[float, str]:
+def run_score(
+    scalars: dict, tag: str | None, score: str = "auto", last_n: int = 100
+) -> tuple[float, str]:
     """A run's score and the tag it came from; LookupError with the reason when it has none."""
     candidates = [tag] if tag else [EVAL_TAG, TRAIN_TAG]
     for name in candidates:
-        if name in scalars:
-            values = scalars[name][1]
-            # An evaluation is one block of episodes: all of it counts. Training values drift
-            # as the agent learns: only the most recent ones describe the final policy.
-            score = values.mean() if name.startswith("eval/") else values[-last_n:].mean()
-            if not math.isfinite(score):
-                raise LookupError(f"score from {name} is {score}")
-            return float(score), name
+        if name not in scalars:
+            continue
+        steps, values = scalars[name]
+        if score == "auto":
+            # This project's evaluation is one block of episodes (step = episode index): all
+            # of it counts. Training returns drift as the agent learns: only the latest count.
+            # Other tags (SB3's eval/mean_reward, charts/expected_return) log one value per
+            # evaluation: the last is the final policy's.
+            score = {EVAL_TAG: "mean", TRAIN_TAG: "last-n"}.get(name, "last-eval")
+        if score == "mean":
+            result = values.mean()
+        elif score == "last-n":
+            result = values[-last_n:].mean()
+        elif score == "max":
+            result = values.max()
+        else:
+            result = values[steps == steps[-1]].mean()
+        if not math.isfinite(result):
+            raise LookupError(f"score from {name} is {result}")
+        return float(result), name
     raise LookupError(f"no {' or '.join(candidates)} scalars")
 
 
 def collect_runs(
-    run_dirs: Sequence[Path], tag: str | None, last_n: int
+    folders: Sequence[RunFolder],
+    tag: str | None = None,
+    score: str = "auto",
+    last_n: int = 100,
+    include_eval_runs: bool = False,
 ) -> tuple[list[ScoredRun], list[dict], list[str]]:
     """Score every run; runs without a score are listed as skipped with the reason."""
-    runs, skipped, notes = [], [], []
-    curve_tag = tag if tag and not tag.startswith("eval/") else TRAIN_TAG
-    for run_dir in run_dirs:
-        name = RUN_NAME.match(run_dir.name)
+    runs, skipped, notes, tags_seen = [], [], [], set()
+    for folder in folders:
+        if folder.reevaluation and not include_eval_runs:
+            reason = "a re-evaluation (--load-model), not a training run (--include-eval-runs)"
+            skipped.append({"run_dir": str(folder.path), "reason": reason})
+            continue
         try:
-            scalars, file_notes = read_run_scalars(run_dir)
-            score, source = run_score(scalars, tag, last_n)
+            scalars = read_run_scalars(folder.path, notes)
+            tags_seen |= set(scalars)
+            value, source = run_score(scalars, tag, score, last_n)
         except CorruptEventFile as error:
-            skipped.append({"run_dir": str(run_dir), "reason": f"corrupt event file: {error}"})
+            skipped.append({"run_dir": str(folder.path), "reason": f"corrupt event file: {error}"})
             continue
         except OSError as error:
-            skipped.append({"run_dir": str(run_dir), "reason": f"unreadable: {error}"})
+            skipped.append({"run_dir": str(folder.path), "reason": f"unreadable: {error}"})
             continue
         except LookupError as error:
-            skipped.append({"run_dir": str(run_dir), "reason": str(error.args[0])})
+            skipped.append({"run_dir": str(folder.path), "reason": str(error.args[0])})
             continue
-        notes += file_notes
         success = scalars.get(SUCCESS_TAG)
+        # The evaluation block is indexed by episode, not env step: curves come from training.
+        curve_tag = TRAIN_TAG if source == EVAL_TAG else source
         runs.append(
             ScoredRun(
-                env_id=name["env_id"],
-                algorithm=name["algorithm"],
-                seed=int(name["seed"]),
-                run_dir=run_dir,
-                score=score,
-                source=source,
+                env_id=folder.env_id,
+                algorithm=folder.algorithm,
+                seed=folder.seed,
+                origin=str(folder.path),
+                score=value,
+                tag=source,
                 success_rate=None if success is None else float(success[1][-1]),
                 curve=scalars.get(curve_tag),
+                curve_tag=curve_tag,
             )
+        )
+    if tag and tags_seen and tag not in tags_seen:
+        shown = ", ".join(sorted(tags_seen)[:12]) + (", ..." if len(tags_seen) > 12 else "")
+        raise SystemExit(f"error: no run logs --tag {tag}; the runs log: {shown}")
+    fallback = [run.origin for run in runs if not tag and run.tag == TRAIN_TAG]
+    if fallback:
+        notes.append(
+            f"{len(fallback)} runs have no {EVAL_TAG} (killed or partial?) and are scored from "
+            f"their training returns, {TRAIN_TAG}: " + ", ".join(fallback)
         )
     return runs, skipped, notes
 
 
+def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> list[ScoredRun]:
+    """Runs from a CSV with columns env_id, algorithm, seed, score (constants may stand in)."""
+    try:
+        with open(path, newline="", encoding="utf-8") as file:
+            rows = list(csv.DictReader(file))
+            columns = rows[0].keys() if rows else []
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise SystemExit(f"error: {path}: cannot read it as a CSV table ({error})") from None
+    given = {"env_id": env_id, "algorithm": algorithm}
+    missing = [c for c in CSV_COLUMNS if c not in columns and given.get(c) is None]
+    if not rows:
+        raise SystemExit(f"error: {path}: no rows (a header {','.join(CSV_COLUMNS)} and scores)")
+    if missing:
+        raise SystemExit(
+            f"error: {path}: no column {', '.join(missing)} (needs {', '.join(CSV_COLUMNS)})"
+        )
+    runs = []
+    for line, row in enumerate(rows, start=2):
+        cells = {c: given.get(c) or (row.get(c) or "").strip() for c in CSV_COLUMNS}
+        try:
+            seed, value = int(cells["seed"]), float(cells["score"])
+        except ValueError:
+            value = math.nan
+        if not (cells["env_id"] and cells["algorithm"] and math.isfinite(value)):
+            raise SystemExit(
+                f"error: {path} line {line}: needs an env_id, an algorithm, an integer seed "
+                f"and a finite score, got {','.join(cells.values())}"
+            )
+        tag = (row.get("tag") or "").strip()
+        runs.append(
+            ScoredRun(cells["env_id"], cells["algorithm"], seed, f"{path} line {line}", value, tag)
+        )
+    return runs
+
+
+def duplicate_seed_notes(runs: Sequence[ScoredRun]) -> list[str]:
+    """A warning for each group that holds a seed twice (a copy, or a re-evaluation)."""
+    origins: dict[tuple[str, str, int], list[str]] = {}
+    for run in runs:
+        origins.setdefault((run.env_id, run.algorithm, run.seed), []).append(run.origin)
+    return [
+        f"warning: {env_id} / {algorithm} holds seed {seed} {len(where)} times: " + ", ".join(where)
+        for (env_id, algorithm, seed), where in sorted(origins.items())
+        if len(where) > 1
+    ]
+
+
 def parse_references(
-    random_flags: Sequence[str], expert_flags: Sequence[str], builtin: bool = True
+    random_flags: Sequence[str], expert_flags: Sequence[str]
 ) -> dict[str, tuple[float, float]]:
-    """Built-in references (unless builtin is False) updated by ENV=VALUE flags."""
-    references = {env: list(pair) for env, pair in BUILTIN_REFERENCES.items() if builtin}
+    """Built-in references updated by ENV=VALUE flags."""
+    references = {env: list(pair) for env, pair in BUILTIN_REFERENCES.items()}
     for flags, slot, flag in (
         (random_flags, 0, "--random-score"),
         (expert_flags, 1, "--expert-score"),
@@ -496,7 +724,11 @@ def metric_intervals(
 
 
 def analyse(
-    runs: Sequence[ScoredRun], references: dict, reps: int, seed: int
+    runs: Sequence[ScoredRun],
+    references: dict,
+    reps: int,
+    seed: int,
+    tau: tuple[float, float] | None = None,
 ) -> tuple[dict, list[str]]:
     """Everything stats.json holds (groups, aggregate, improvement, profile), and notes."""
     notes = []
@@ -510,8 +742,6 @@ def analyse(
 
     groups = []
     for (env_id, algorithm), x in scores.items():
-        if len({run.source for run in members[env_id, algorithm]}) > 1:
-            notes.append(f"{env_id} / {algorithm}: runs scored from different tags")
         reference = references.get(env_id)
         metrics, degenerate = metric_intervals(
             [x], None if reference is None else reference[1], reps, rng_for(seed, env_id, algorithm)
@@ -529,6 +759,15 @@ def analyse(
             }
         )
 
+    few = [
+        f"{env_id} / {algorithm}" for (env_id, algorithm), x in scores.items() if len(x) <= FEW_RUNS
+    ]
+    if few:
+        notes.append(
+            f"{len(few)} groups have {FEW_RUNS} runs or fewer ({', '.join(few)}): their IQM trims "
+            "nothing (it equals the mean) and a bootstrap interval cannot reach past the runs' "
+            "own range; more seeds give intervals that mean something"
+        )
     for env_id in tasks:
         if env_id not in references:
             notes.append(
@@ -572,7 +811,7 @@ def analyse(
         "groups": groups,
         "aggregate": aggregate,
         "probability_of_improvement": improvement_pairs(scores, algorithms, reps, seed),
-        "performance_profile": performance_profile(profile_inputs, seed),
+        "performance_profile": performance_profile(profile_inputs, seed, tau),
     }
     return stats, notes
 
@@ -606,12 +845,22 @@ def improvement_pairs(scores: dict, algorithms: list[str], reps: int, seed: int)
     return sorted(pairs, key=lambda pair: -pair["point"])
 
 
-def performance_profile(task_scores_by_algorithm: dict, seed: int) -> dict | None:
-    """Fraction of runs above each normalised threshold tau, with bootstrap bands."""
+def performance_profile(
+    task_scores_by_algorithm: dict, seed: int, tau: tuple[float, float] | None = None
+) -> dict | None:
+    """Fraction of runs above each normalised threshold tau, with bootstrap bands.
+
+    The thresholds span tau, or else the runs' own range padded by 5% on each side (so runs
+    that all sit near 100 get a readable profile, not a step at the edge of 0..100).
+    """
     if not task_scores_by_algorithm:
         return None
-    everything = np.concatenate([np.concatenate(t) for t in task_scores_by_algorithm.values()])
-    taus = np.linspace(min(0.0, everything.min()), max(100.0, everything.max()), PROFILE_POINTS)
+    if tau is None:
+        everything = np.concatenate([np.concatenate(t) for t in task_scores_by_algorithm.values()])
+        low, high = everything.min(), everything.max()
+        pad = 0.05 * (high - low) if high > low else 1.0
+        tau = (low - pad, high + pad)
+    taus = np.linspace(*tau, PROFILE_POINTS)
     curves = []
     for algorithm, task_scores in task_scores_by_algorithm.items():
         point, low, high = bootstrap(
@@ -651,31 +900,35 @@ def moving_average(y: np.ndarray, window: int) -> np.ndarray:
     return (cumulative[ends] - cumulative[starts]) / (ends - starts)
 
 
-def learning_curves(curves: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator):
+def learning_curves(
+    curves: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator, smooth: bool = True
+):
     """Curves of one algorithm on one task, against steps and against fraction of the run.
 
-    Several seeds: each is binned onto a common grid (steps up to the shortest run, or 200
-    points of the run's fraction) and the IQM across seeds is drawn with a bootstrap band.
-    One seed: its 50-episode moving average. Each panel is (x, point, low, high).
+    Several seeds: each is binned onto a common grid (100 points of steps up to the shortest
+    run, or of the run's fraction) and the IQM across seeds is drawn with a bootstrap band.
+    One seed: its values, as a 50-value moving average if smooth (per-episode returns are
+    noisy; a tag of evaluation means or exact returns is not). Each panel is (x, point, low,
+    high).
     """
     fractions = [
         steps / steps[-1] if steps[-1] > 0 else np.zeros(len(steps)) for steps, _ in curves
     ]
     if len(curves) == 1:
         (steps, returns), fraction = curves[0], fractions[0]
-        smooth = moving_average(returns, SMOOTH_EPISODES)
-        return (steps, smooth, None, None), (fraction, smooth, None, None)
+        shown = moving_average(returns, SMOOTH_EPISODES) if smooth else returns
+        return (steps, shown, None, None), (fraction, shown, None, None)
     panels = []
     for xs, edges in (
         (
             [steps for steps, _ in curves],
-            np.linspace(0, min(s[-1] for s, _ in curves), STEP_POINTS + 1),
+            np.linspace(0, min(s[-1] for s, _ in curves), CURVE_POINTS + 1),
         ),
-        (fractions, np.linspace(0.0, 1.0, FRACTION_POINTS + 1)),
+        (fractions, np.linspace(0.0, 1.0, CURVE_POINTS + 1)),
     ):
         grid = np.stack([binned_curve(x, y, edges) for x, (_, y) in zip(xs, curves, strict=True)])
         point, low, high = bootstrap(
-            lambda counts, g=grid: curve_iqm(g, counts), [len(grid)], BAND_REPS, rng
+            lambda counts, g=grid: curve_iqm(g, counts), [len(grid)], CURVE_REPS, rng
         )
         panels.append(((edges[:-1] + edges[1:]) / 2, point, low, high))
     return tuple(panels)
@@ -759,12 +1012,13 @@ def report(stats: dict, references: dict, reps: int, seed: int) -> str:
 
 
 def write_scores_csv(runs: Sequence[ScoredRun], path: Path) -> None:
+    """Every run's score and the tag it came from: itself a score table eval_stats reads."""
     with open(path, "w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["env_id", "algorithm", "seed", "run_dir", "score"])
-        for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, str(r.run_dir))):
+        writer.writerow([*CSV_COLUMNS, "tag", "origin"])
+        for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, r.origin)):
             writer.writerow(
-                [run.env_id, run.algorithm, run.seed, str(run.run_dir), repr(run.score)]
+                [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag, run.origin]
             )
 
 
@@ -803,6 +1057,8 @@ def draw_interval_rows(ax, labels, estimates, colors) -> None:
                 alpha=0.55,
             )
         ax.plot([entry["point"]] * 2, [row - 0.35, row + 0.35], color="black", lw=2)
+        if entry["ci_low"] is None:  # a lone tick is easy to miss: mark it
+            ax.plot(entry["point"], row, "o", color=color, markeredgecolor="black", ms=8)
     if all(entry["point"] is None for entry in estimates):
         ax.text(0.5, 0.5, "no reference", transform=ax.transAxes, ha="center", color="gray")
         ax.set_xticks([])
@@ -834,11 +1090,15 @@ def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) ->
 
 
 def plot_improvement(pairs: list[dict], path: Path, colors: dict) -> Path:
-    """P(X > Y) of each pair with its 95% interval; 0.5 is a coin toss."""
-    figure, (ax,) = new_figure(1, 8, 1.4 + 0.45 * len(pairs))
+    """P(X > Y) of each pair with its 95% interval, its value written beside it; 0.5 is a
+    coin toss. With one run per algorithm there is no interval, only the point."""
+    figure, (ax,) = new_figure(1, 9, 1.4 + 0.45 * len(pairs))
     draw_interval_rows(
         ax, [f"{p['x']} > {p['y']}" for p in pairs], pairs, [colors[p["x"]] for p in pairs]
     )
+    for row, pair in enumerate(pairs):
+        text = with_interval(pair) if pair["ci_low"] is not None else f"{fmt(pair['point'])}, 1 run"
+        ax.annotate(text, (1.01, row), xycoords=("axes fraction", "data"), va="center", fontsize=8)
     ax.axvline(0.5, color="gray", ls="--", lw=1)
     ax.set_xlim(0, 1)
     ax.set_xlabel("probability of improvement P(X > Y), 95% CI")
@@ -864,26 +1124,31 @@ def plot_profile(profile: dict, path: Path, colors: dict) -> Path:
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend()
-    ax.set_title("performance profile over the aggregate's tasks (bands: 95% CI)")
+    bands = " (bands: 95% CI)" if any(c["low"] is not None for c in profile["curves"]) else ""
+    ax.set_title(f"performance profile over the aggregate's tasks{bands}")
     return save(figure, path)
 
 
-def plot_learning_curves(env_id: str, panels_by_algorithm: dict, path: Path, colors: dict) -> Path:
-    """Per algorithm: returns against environment steps and against the fraction of the run."""
+def plot_learning_curves(
+    env_id: str, tag: str, panels_by_algorithm: dict, path: Path, colors: dict
+) -> Path:
+    """Per algorithm: the tag against environment steps and against the fraction of the run."""
     figure, axes = new_figure(2, 12, 4.2)
     for algorithm, (panels, n_runs) in panels_by_algorithm.items():
-        shown = (
-            f"IQM of {n_runs} seeds" if n_runs > 1 else f"1 seed, {SMOOTH_EPISODES}-episode mean"
-        )
-        label = f"{algorithm} ({shown})"
+        if n_runs > 1:
+            shown = f"IQM of {n_runs} seeds"
+        else:
+            shown = f"1 seed, {SMOOTH_EPISODES}-episode mean" if tag == TRAIN_TAG else "1 seed"
         for ax, panel in zip(axes, panels, strict=True):
-            draw_band(ax, *panel, colors[algorithm], label)
+            draw_band(ax, *panel, colors[algorithm], f"{algorithm} ({shown})")
     for ax, xlabel in zip(axes, ["environment steps", "fraction of the run"], strict=True):
         ax.set_xlabel(xlabel)
-        ax.set_ylabel("episodic return")
+        ax.set_ylabel(tag)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    figure.suptitle(f"{env_id}: learning curves (bands: 95% bootstrap CI of the IQM)")
+    banded = any(panels[0][2] is not None for panels, _ in panels_by_algorithm.values())
+    bands = " (bands: 95% bootstrap CI of the IQM)" if banded else ""
+    figure.suptitle(f"{env_id}: learning curves{bands}")
     return save(figure, path)
 
 
@@ -907,19 +1172,17 @@ def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int
         written.append(
             plot_intervals(entries, f"{env_id}: raw score, 95% bootstrap CIs", path, colors)
         )
+        with_curves = [run for run in runs if run.env_id == env_id and run.curve is not None]
         panels = {}
-        for algorithm in sorted({run.algorithm for run in runs if run.env_id == env_id}):
-            curves = [
-                run.curve
-                for run in runs
-                if (run.env_id, run.algorithm) == (env_id, algorithm) and run.curve is not None
-            ]
-            if curves:
-                rng = rng_for(seed, "curve", env_id, algorithm)
-                panels[algorithm] = (learning_curves(curves, rng), len(curves))
+        for algorithm in sorted({run.algorithm for run in with_curves}):
+            curves = [run.curve for run in with_curves if run.algorithm == algorithm]
+            rng = rng_for(seed, "curve", env_id, algorithm)
+            smooth = with_curves[0].curve_tag == TRAIN_TAG
+            panels[algorithm] = (learning_curves(curves, rng, smooth), len(curves))
         if panels:
             path = out_dir / f"learning_curves_{file_safe(env_id)}.png"
-            written.append(plot_learning_curves(env_id, panels, path, colors))
+            tag = with_curves[0].curve_tag
+            written.append(plot_learning_curves(env_id, tag, panels, path, colors))
     if stats["performance_profile"]:
         written.append(
             plot_profile(stats["performance_profile"], out_dir / "performance_profile.png", colors)
@@ -938,41 +1201,66 @@ def validate(args: Args) -> dict[str, tuple[float, float]]:
         raise SystemExit(f"error: --last-n must be at least 1, got {args.last_n}")
     if args.seed < 0:
         raise SystemExit(f"error: --seed must be non-negative, got {args.seed}")
-    if args.tag is not None and not args.tag:
-        raise SystemExit("error: --tag must not be empty")
-    # The built-in references are episodic returns: they do not apply to a --tag that scores
-    # something else (a success rate, a loss), which needs references of its own from flags.
-    returns = args.tag is None or args.tag.endswith("return")
-    return parse_references(args.random_score, args.expert_score, builtin=returns)
+    for flag, value in (
+        ("--tag", args.tag),
+        ("--env-id", args.env_id),
+        ("--algorithm", args.algorithm),
+    ):
+        if value is not None and not value.strip():
+            raise SystemExit(f"error: {flag} must not be empty")
+    if not args.inputs:
+        raise SystemExit("error: give at least one runs folder or .csv score table")
+    if args.tau is not None and not (
+        all(math.isfinite(t) for t in args.tau) and args.tau[0] < args.tau[1]
+    ):
+        raise SystemExit(f"error: --tau expects LOW HIGH, finite with LOW < HIGH, got {args.tau}")
+    return parse_references(args.random_score, args.expert_score)
+
+
+def write_outputs(out_dir: Path, stats: dict, runs: Sequence[ScoredRun], plots: bool, seed: int):
+    """stats.json, scores.csv and the plots; an --out that refuses them is one error line."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "stats.json").write_text(json.dumps(stats, indent=2) + "\n")
+        write_scores_csv(runs, out_dir / "scores.csv")
+        return write_plots(stats, runs, out_dir, seed) if plots else []
+    except OSError as error:
+        raise SystemExit(f"error: --out {out_dir}: cannot write there ({error.strerror})") from None
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = tyro.cli(Args, description=__doc__)
     references = validate(args)
-    out_dir = Path(args.out) if args.out else Path(args.runs_dirs[0]) / "_stats"
-    run_dirs = find_run_dirs(args.runs_dirs, out_dir)
-    runs, skipped, notes = collect_runs(run_dirs, args.tag, args.last_n)
+    pattern = args.pattern and compile_pattern(args.pattern, args.env_id, args.algorithm)
+    folders, tables = split_inputs(args.inputs)
+    out_dir = Path(args.out) if args.out else default_out(args.inputs)
+    check_out(out_dir)
+    runs, skipped, notes = [], [], []
+    if folders:
+        run_folders = find_runs(folders, out_dir, pattern, args.env_id, args.algorithm)
+        runs, skipped, notes = collect_runs(
+            run_folders, args.tag, args.score, args.last_n, args.include_eval_runs
+        )
+    for table in tables:
+        runs += read_score_table(table, args.env_id, args.algorithm)
     if not runs:
         for entry in skipped:
             print(f"skipped {entry['run_dir']}: {entry['reason']}")
-        raise SystemExit(f"error: none of the {len(run_dirs)} run folders has a score (see stdout)")
+        raise SystemExit(f"error: none of the {len(skipped)} run folders has a score (see stdout)")
 
-    stats, analysis_notes = analyse(runs, references, args.reps, args.seed)
+    stats, analysis_notes = analyse(runs, references, args.reps, args.seed, args.tau)
     stats["skipped"] = skipped
-    stats["notes"] = notes + analysis_notes
+    stats["notes"] = notes + duplicate_seed_notes(runs) + analysis_notes
     stats["settings"] = {
-        "runs_dirs": list(args.runs_dirs),
+        "inputs": list(args.inputs),
         "tag": args.tag,
+        "score": args.score,
         "last_n": args.last_n,
         "reps": args.reps,
         "seed": args.seed,
         "confidence": CONFIDENCE,
         "references": {env_id: {"random": r, "expert": e} for env_id, (r, e) in references.items()},
     }
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "stats.json").write_text(json.dumps(stats, indent=2) + "\n")
-    write_scores_csv(runs, out_dir / "scores.csv")
-    plots = write_plots(stats, runs, out_dir, args.seed) if args.plots else []
-
+    plots = write_outputs(out_dir, stats, runs, args.plots, args.seed)
     print(report(stats, references, args.reps, args.seed))
     print(f"\nwrote {out_dir / 'stats.json'}, {out_dir / 'scores.csv'} and {len(plots)} plots")

@@ -22,7 +22,7 @@ from eval_stats import (  # noqa: E402
     ScoredRun,
     analyse,
     collect_runs,
-    find_run_dirs,
+    find_runs,
     metric_intervals,
     parse_references,
     rng_for,
@@ -60,16 +60,7 @@ def bench_bootstrap() -> None:
     )
 
     runs = [
-        ScoredRun(
-            f"Env{t}-v0",
-            f"alg{a}",
-            seed,
-            Path("."),
-            float(score),
-            "eval/episodic_return",
-            None,
-            None,
-        )
+        ScoredRun(f"Env{t}-v0", f"alg{a}", seed, ".", float(score), "eval/episodic_return")
         for a, task_scores in scores.items()
         for t, x in enumerate(task_scores)
         for seed, score in enumerate(x)
@@ -102,7 +93,7 @@ def bench_reading() -> None:
             shutil.copy(event_file, run / event_file.name)
 
         def read_all():
-            runs, skipped, _ = collect_runs(find_run_dirs([str(root)], root / "_stats"), None, 100)
+            runs, skipped, _ = collect_runs(find_runs([str(root)], root / "_stats"))
             assert len(runs) == READ_RUNS and not skipped and len(runs[0].curve[1]) == SCALARS
 
         seconds = best_of(3, read_all)

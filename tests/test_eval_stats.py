@@ -202,9 +202,8 @@ def test_normalisation_and_references():
     assert refs["Hopper-v5"] == (-20.272305, 3234.3) and refs["CartPole-v1"][1] == 500.0
     refs = es.parse_references(["WindyGrid-v0=-100", "New-v0=-5"], ["New-v0=5"])
     assert refs["WindyGrid-v0"] == (-100.0, 80.21) and refs["New-v0"] == (-5.0, 5.0)
-    assert es.parse_references(["New-v0=0"], ["New-v0=1"], builtin=False) == {"New-v0": (0.0, 1.0)}
-    assert "WindyGrid-v0" in es.validate(es.Args(tag="eval/expected_return"))
-    assert es.validate(es.Args(tag="eval/success_rate")) == {}  # not a return: no built-ins
+    # References go by env id whatever the tag (SB3's eval/mean_reward is a return too).
+    assert "CartPole-v1" in es.validate(es.Args(tag="eval/mean_reward"))
     for random, expert, message in [
         (["New-v0=1"], [], "give --expert-score too"),
         (["New-v0"], [], "ENV=NUMBER"),
@@ -216,31 +215,41 @@ def test_normalisation_and_references():
             es.parse_references(random, expert)
 
 
-def test_run_score_sources():
+def test_run_score_sources_and_modes():
     train = (np.arange(150), np.concatenate([np.zeros(50), np.full(100, 7.0)]))
     evaluation = (np.arange(4), np.array([1.0, 2.0, 3.0, 4.0]))
-    assert es.run_score({"charts/episodic_return": train}, None, 100) == (
-        7.0,
-        "charts/episodic_return",
-    )
-    both = {"charts/episodic_return": train, "eval/episodic_return": evaluation}
-    assert es.run_score(both, None, 100) == (2.5, "eval/episodic_return")
-    assert es.run_score(both, "charts/episodic_return", 120) == (
-        100 * 7.0 / 120,
-        "charts/episodic_return",
-    )
+    # SB3's EvalCallback: one mean per evaluation, at the env step it ran.
+    sb3 = (np.array([500, 1000, 1500]), np.array([20.0, 90.0, 60.0]))
+    # Values logged at one step form one evaluation: the last is the mean of the last block.
+    blocks = (np.array([10, 10, 20, 20, 20]), np.array([1.0, 2.0, 4.0, 5.0, 9.0]))
+    scalars = {
+        "charts/episodic_return": train,
+        "eval/episodic_return": evaluation,
+        "eval/mean_reward": sb3,
+        "custom": blocks,
+    }
+    only_train = {"charts/episodic_return": train}
+    assert es.run_score(only_train, None) == (7.0, "charts/episodic_return")  # the fallback
+    assert es.run_score(scalars, None) == (2.5, "eval/episodic_return")
+    assert es.run_score(scalars, "charts/episodic_return", last_n=120)[0] == 100 * 7.0 / 120
+    assert es.run_score(scalars, "eval/mean_reward") == (60.0, "eval/mean_reward")
+    for score, expected in [("last-eval", 6.0), ("mean", 21 / 5), ("last-n", 7.0), ("max", 9.0)]:
+        assert es.run_score(scalars, "custom", score, last_n=2)[0] == expected, score
+    assert es.run_score(scalars, "eval/episodic_return", "last-eval")[0] == 4.0
     with pytest.raises(LookupError, match="no eval/other"):
-        es.run_score(both, "eval/other", 100)
+        es.run_score(scalars, "eval/other")
     with pytest.raises(LookupError, match="nan"):
-        es.run_score({"eval/episodic_return": (np.arange(1), np.array([np.nan]))}, None, 100)
+        es.run_score({"eval/episodic_return": (np.arange(1), np.array([np.nan]))}, None)
 
 
 # --- event files ------------------------------------------------------------------------
 
 
 def test_crc_matches_tensorboard():
-    rows = np.random.default_rng(11).integers(0, 256, size=(20, 13), dtype=np.uint8)
-    assert list(es.masked_crc32c(rows)) == [tb_masked_crc(bytes(row)) for row in rows]
+    rng = np.random.default_rng(11)
+    for length in (0, 1, 8, 13, 1000):
+        data = rng.bytes(length)
+        assert es.masked_crc32c(data) == tb_masked_crc(data)
 
 
 def test_reads_every_scalar(tmp_path):
@@ -248,7 +257,8 @@ def test_reads_every_scalar(tmp_path):
     run = write_run(
         tmp_path, "CartPole-v1", "a2c", 0, eval_returns=[1.5, 2.5], train_returns=values
     )
-    scalars, notes = es.read_run_scalars(run)
+    notes = []
+    scalars = es.read_run_scalars(run, notes)
     steps, read = scalars["charts/episodic_return"]
     assert notes == [] and len(read) == 3000 and (steps == 10 * np.arange(1, 3001)).all()
     np.testing.assert_array_equal(read, values)  # float32 round trip, exact
@@ -263,8 +273,8 @@ def test_reads_tensor_scalars_written_by_other_libraries(tmp_path):
         summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag="ret", tensor=tensor)])
         writer.add_event(event_pb2.Event(step=step, wall_time=0.0, summary=summary))
     writer.close()
-    scalars, _ = es.read_run_scalars(run_dir)
-    assert es.run_score(scalars, "ret", 2) == (6.0, "ret")
+    scalars = es.read_run_scalars(run_dir, [])
+    assert es.run_score(scalars, "ret", "last-n", 2) == (6.0, "ret")
 
 
 def test_truncated_last_record_is_read_up_to_the_cut(tmp_path):
@@ -275,7 +285,8 @@ def test_truncated_last_record_is_read_up_to_the_cut(tmp_path):
     # Cut inside the last record's payload CRC, its payload, its header; then into the one before.
     for cut, returns_left in [(1, 40), (last // 2, 40), (last - 5, 40), (last + 2, 39)]:
         path.write_bytes(whole[:-cut])
-        scalars, notes = es.read_run_scalars(run)
+        notes = []
+        scalars = es.read_run_scalars(run, notes)
         assert len(notes) == 1 and "cut short" in notes[0]
         assert "charts/SPS" not in scalars
         np.testing.assert_array_equal(scalars["charts/episodic_return"][1], np.arange(returns_left))
@@ -290,22 +301,136 @@ def test_corrupt_event_files_raise_a_clear_error(tmp_path):
         damaged[position] ^= 0xFF
         path.write_bytes(bytes(damaged))
         with pytest.raises(es.CorruptEventFile, match="fails its checksum"):
-            es.read_run_scalars(run)
+            es.read_run_scalars(run, [])
     path.write_bytes(np.random.default_rng(13).bytes(500))
     with pytest.raises(es.CorruptEventFile, match=str(path.name)):
-        es.read_run_scalars(run)
+        es.read_run_scalars(run, [])
 
 
-def test_run_discovery(tmp_path):
-    with pytest.raises(SystemExit, match="does not exist"):
-        es.find_run_dirs([str(tmp_path / "missing")], tmp_path / "_stats")
-    with pytest.raises(SystemExit, match="no run folders"):
-        es.find_run_dirs([str(tmp_path)], tmp_path / "_stats")
+def identities(found):
+    return sorted((f.env_id, f.algorithm, f.seed, f.reevaluation) for f in found)
+
+
+def test_cleanrl_discovery_skips_the_output_and_counts_a_folder_once(tmp_path):
+    with pytest.raises(SystemExit, match="no run folders matching ENV__EXP__SEED__TIME"):
+        es.find_runs([str(tmp_path)], tmp_path / "_stats")
     run = write_run(tmp_path / "sweep", "CartPole-v1", "a2c", 0, eval_returns=[1.0])
     write_run(tmp_path / "_stats", "CartPole-v1", "a2c", 1, eval_returns=[1.0])  # the output
     (tmp_path / "notes").mkdir()
-    found = es.find_run_dirs([str(tmp_path), str(tmp_path / "sweep")], tmp_path / "_stats")
-    assert found == [run]
+    found = es.find_runs([str(tmp_path), str(tmp_path / "sweep")], tmp_path / "_stats")
+    assert [f.path for f in found] == [run]
+    assert identities(found) == [("CartPole-v1", "a2c", 0, False)]
+    # A --load-model re-evaluation is found and marked; collect_runs skips it, naming it.
+    reevaluation = run.with_name(run.name + "-eval")
+    shutil.copytree(run, reevaluation)
+    found = es.find_runs([str(tmp_path / "sweep")], tmp_path / "_stats")
+    assert identities(found)[1] == ("CartPole-v1", "a2c", 0, True)
+    runs, skipped, _ = es.collect_runs(found)
+    assert [r.origin for r in runs] == [str(run)]
+    assert skipped[0]["run_dir"] == str(reevaluation) and "re-evaluation" in skipped[0]["reason"]
+    runs, skipped, _ = es.collect_runs(found, include_eval_runs=True)
+    assert len(runs) == 2 and not skipped
+    (warning,) = es.duplicate_seed_notes(runs)
+    assert "CartPole-v1 / a2c holds seed 0 2 times" in warning and str(reevaluation) in warning
+
+
+def write_sb3_run(root, name, values, step=1000):
+    """A folder as SB3's tensorboard_log writes it: {tb_log_name}_{n}/events..."""
+    writer = SummaryWriter(str(root / name))
+    for index, value in enumerate(values):
+        writer.add_scalar("eval/mean_reward", value, step * (index + 1))
+    writer.close()
+    return root / name
+
+
+def test_sb3_layout_pattern_and_constants(tmp_path):
+    logs = tmp_path / "sb3" / "CartPole-v1"
+    for n in (1, 2):
+        write_sb3_run(logs, f"PPO_{n}", [10.0, 20.0 * n])
+    write_sb3_run(tmp_path / "sb3" / "Acrobot-v1", "A2C_1", [-300.0])
+    (tmp_path / "sb3" / "CartPole-v1" / "README_1").mkdir()  # no event files: not a run
+    found = es.find_runs([str(tmp_path / "sb3")], tmp_path / "_stats")
+    assert identities(found) == [
+        ("Acrobot-v1", "A2C", 1, False),
+        ("CartPole-v1", "PPO", 1, False),
+        ("CartPole-v1", "PPO", 2, False),
+    ]
+    runs, _, _ = es.collect_runs(found, tag="eval/mean_reward")
+    assert sorted(r.score for r in runs) == [-300.0, 20.0, 40.0]  # the last evaluation
+    # Constants stand in for names: the folder given is one run of one thing.
+    found = es.find_runs([str(logs / "PPO_2")], tmp_path / "_stats", env_id="X-v0", algorithm="y")
+    assert identities(found) == [("X-v0", "y", 2, False)]
+    # A layout of one's own: relative to the folder given.
+    for seed in (3, 4):
+        write_sb3_run(tmp_path / "mine" / "Pong-v5" / "dqn", f"seed{seed}", [1.0])
+    pattern = es.compile_pattern(
+        r"(?P<env_id>[^/]+)/(?P<algorithm>[^/]+)/seed(?P<seed>\d+)", None, None
+    )
+    found = es.find_runs([str(tmp_path / "mine")], tmp_path / "_stats", pattern)
+    assert identities(found) == [("Pong-v5", "dqn", 3, False), ("Pong-v5", "dqn", 4, False)]
+    pattern = es.compile_pattern(r"[^/]+/dqn/seed(?P<seed>\d+)", "Pong-v5", "dqn")
+    found = es.find_runs([str(tmp_path / "mine")], tmp_path / "_stats", pattern, "Pong-v5", "dqn")
+    assert identities(found) == [("Pong-v5", "dqn", 3, False), ("Pong-v5", "dqn", 4, False)]
+    with pytest.raises(SystemExit, match="no run folders matching --pattern"):
+        es.find_runs([str(tmp_path / "sb3")], tmp_path / "_stats", pattern)
+
+
+def test_symlinks_are_followed_without_looping(tmp_path):
+    real = write_run(tmp_path / "elsewhere", "CartPole-v1", "a2c", 3, eval_returns=[1.0])
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "linked").symlink_to(real.parent)  # a link to a folder of runs
+    (tmp_path / "runs" / "loop").symlink_to(tmp_path / "runs")  # a link to its own parent
+    found = es.find_runs([str(tmp_path / "runs")], tmp_path / "_stats")
+    assert identities(found) == [("CartPole-v1", "a2c", 3, False)]
+
+
+@pytest.mark.parametrize(
+    "pattern, constants, message",
+    [
+        (r"(?P<env_id>[^/]+)/(?P<algorithm>[^/]+)", {}, r"no named group \(\?P<seed>"),
+        (r"(?P<seed>\d+)", {"env_id": "X-v0"}, r"no named group \(\?P<algorithm>"),
+        (r"(?P<seed>\d+", {}, "--pattern is not a regular expression"),
+    ],
+)
+def test_bad_patterns(pattern, constants, message):
+    with pytest.raises(SystemExit, match=message):
+        es.compile_pattern(pattern, constants.get("env_id"), constants.get("algorithm"))
+
+
+def test_pattern_seed_that_is_not_a_number(tmp_path):
+    write_sb3_run(tmp_path, "seedX", [1.0])
+    pattern = es.compile_pattern(r"seed(?P<seed>\w+)", "X-v0", "a")
+    with pytest.raises(SystemExit, match="the seed of .*seedX is 'X', not an integer"):
+        es.find_runs([str(tmp_path)], tmp_path / "_stats", pattern)
+
+
+def test_default_out_is_never_inside_a_run(tmp_path):
+    run = write_run(tmp_path / "runs", "CartPole-v1", "a2c", 0, eval_returns=[1.0])
+    other = write_run(tmp_path / "runs" / "sweep", "CartPole-v1", "a2c", 1, eval_returns=[1.0])
+    assert es.default_out([str(tmp_path / "runs")]) == tmp_path / "runs" / "_stats"
+    assert es.default_out([str(run)]) == tmp_path / "runs" / "_stats"  # beside the run
+    assert es.default_out([str(run), str(other)]) == tmp_path / "runs" / "_stats"
+    assert es.default_out([str(run / "x" / "y")]) == tmp_path / "runs" / "_stats"
+    write_sb3_run(tmp_path / "sb3" / "CartPole-v1", "PPO_1", [1.0])
+    assert es.default_out([str(tmp_path / "sb3/CartPole-v1/PPO_1")]) == (
+        tmp_path / "sb3" / "CartPole-v1" / "_stats"
+    )
+    (tmp_path / "tables").mkdir()
+    table = tmp_path / "tables" / "scores.csv"
+    assert es.default_out([str(table)]) == tmp_path / "tables" / "_stats"
+    es.check_out(tmp_path / "new" / "deeper")  # not there yet: fine, made when written
+
+
+def test_bad_out_folders(tmp_path):
+    run = write_run(tmp_path, "CartPole-v1", "a2c", 0, eval_returns=[1.0])
+    (tmp_path / "a_file").write_text("x")
+    for out, message in [
+        (tmp_path / "a_file", "a_file is a file, not a folder"),
+        (tmp_path / "a_file" / "stats", "a_file is a file, not a folder"),
+        (run / "stats", "is inside a run folder"),
+    ]:
+        with pytest.raises(SystemExit, match=message):
+            es.check_out(out)
 
 
 # --- the command line, end to end ---------------------------------------------------------
@@ -342,6 +467,12 @@ def cli_run(tmp_path_factory):
     event_file(corrupt).write_bytes(bytes(damaged))
     truncated = write_run(root, "Custom-v0", "a2c", 7, [8.0, 8.0])
     event_file(truncated).write_bytes(event_file(truncated).read_bytes()[:-3])  # drops SPS
+    # Killed before anything but SPS was logged, and cut: skipped, the cut still noted.
+    killed = write_run(root, "Custom-v0", "killed", 0)
+    event_file(killed).write_bytes(event_file(killed).read_bytes()[:-3])
+    # A --load-model re-evaluation, and a copy of a run: the same seed twice in a group.
+    shutil.copytree(root / "Custom-v0__a2c__0__1700000000", root / "Custom-v0__a2c__0__1-eval")
+    shutil.copytree(root / "Other-v0__a2c__0__1700000000", root / "Other-v0__a2c__0__1800000000")
     (root / "_stats").mkdir()  # a previous output folder: never read as runs
     shutil.copytree(root / "Other-v0__a2c__0__1700000000", root / "_stats" / "Other-v0__a2c__9__1")
 
@@ -399,14 +530,25 @@ def test_cli_bad_inputs_are_reported_not_fatal(cli_run):
     assert single["metrics"]["iqm"]["point"] == 1600.0 and "degenerate" in stdout
     # Runs without the tag and a corrupt file are skipped with the reason.
     reasons = {Path(s["run_dir"]).name.split("__")[1]: s["reason"] for s in stats["skipped"]}
-    assert set(reasons) == {"untagged", "broken"}
+    assert set(reasons) == {"untagged", "broken", "killed", "a2c"}
     assert "no eval/episodic_return or charts/episodic_return" in reasons["untagged"]
     assert "corrupt event file" in reasons["broken"] and "fails its checksum" in reasons["broken"]
     assert "### skipped runs" in stdout and "broken" in stdout
     # The truncated file is read, with a note; the output folder is not read as runs.
     assert group(stats, "Custom-v0", "a2c")["n_runs"] == 3
-    assert any("cut short" in note for note in stats["notes"])
-    assert group(stats, "Other-v0", "a2c")["n_runs"] == 2
+    cut = [note for note in stats["notes"] if "cut short" in note]
+    assert len(cut) == 2 and any("Custom-v0__killed__0" in note for note in cut)
+    # The re-evaluation is skipped by name; the copied run is a warning naming both folders.
+    assert "Custom-v0__a2c__0__1-eval: a re-evaluation (--load-model)" in stdout
+    (warning,) = [note for note in stats["notes"] if note.startswith("warning:")]
+    assert "Other-v0 / a2c holds seed 0 2 times" in warning and "1800000000" in warning
+    assert group(stats, "Other-v0", "a2c")["n_runs"] == 3  # 2 runs and the copy, not _stats'
+    # Runs scored from training returns are named; so are groups of 3 runs or fewer.
+    (fallback,) = [note for note in stats["notes"] if "scored from" in note]
+    assert fallback.startswith("3 runs have no eval/episodic_return")
+    assert all(f"qlearning_tabular__{seed}" in fallback for seed in range(3))
+    (few,) = [note for note in stats["notes"] if "3 runs or fewer" in note]
+    assert "Hopper-v5 / decision_transformer_eval" in few and "WindyGrid-v0 / a2c" not in few
 
 
 def test_cli_normalised_aggregate(cli_run):
@@ -441,11 +583,14 @@ def test_cli_normalised_aggregate(cli_run):
 
 def test_cli_csv_table_and_plots(cli_run):
     rows, stdout, out = cli_run["rows"], cli_run["stdout"], cli_run["out"]
-    assert list(rows[0]) == ["env_id", "algorithm", "seed", "run_dir", "score"]
-    scored = sum(len(s) for s in EVAL_SCORES.values()) + 3 + 1  # + qlearning + truncated run
+    assert list(rows[0]) == ["env_id", "algorithm", "seed", "score", "tag", "origin"]
+    scored = sum(len(s) for s in EVAL_SCORES.values()) + 3 + 1 + 1  # qlearning, truncated, copy
     assert len(rows) == scored
     hopper = [r for r in rows if r["env_id"] == "Hopper-v5"]
-    assert float(hopper[0]["score"]) == 1600.0 and Path(hopper[0]["run_dir"]).is_dir()
+    assert float(hopper[0]["score"]) == 1600.0 and Path(hopper[0]["origin"]).is_dir()
+    tags = {(r["algorithm"], r["tag"]) for r in rows if r["env_id"] == "WindyGrid-v0"}
+    assert ("qlearning_tabular", "charts/episodic_return") in tags
+    assert ("a2c", "eval/episodic_return") in tags
     windy = stdout[stdout.index("### WindyGrid-v0") :].split("###")[1]
     assert windy.index("| a2c |") < windy.index("| reinforce |") < windy.index("| qlearning")
     assert "success rate" in windy and "### aggregate" in stdout
@@ -461,10 +606,111 @@ def test_cli_csv_table_and_plots(cli_run):
 
 def test_cli_errors_are_one_clear_line(tmp_path):
     assert_user_error(run_cli(tmp_path / "missing"), "does not exist", str(tmp_path / "missing"))
-    write_run(tmp_path, "CartPole-v1", "untagged", 0)
-    result = run_cli(tmp_path)  # every run skipped: the reasons on stdout, then the error
+    write_run(tmp_path / "runs", "CartPole-v1", "untagged", 0)
+    result = run_cli(tmp_path / "runs")  # every run skipped: the reasons on stdout, the error
     assert_user_error(result, "none of the 1 run folders has a score")
     assert "untagged__0" in result.stdout and "no eval/episodic_return" in result.stdout
+    assert not (tmp_path / "runs" / "_stats").exists()  # nothing written on an error
+
+
+def test_cli_bad_inputs_table(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "CartPole-v1", "a2c", 0, eval_returns=[1.0])
+    (tmp_path / "notes.txt").write_text("x")
+    tables = {
+        "no_seed.csv": "env_id,algorithm,score\nCartPole-v1,a2c,1.0\n",
+        "words.csv": "env_id,algorithm,seed,score\nCartPole-v1,a2c,0,1.0\nCartPole-v1,a2c,1,abc\n",
+        "empty.csv": "",
+    }
+    for name, text in tables.items():
+        (tmp_path / name).write_text(text)
+    cases = [
+        ([tmp_path / "notes.txt"], "notes.txt is neither a runs folder nor a .csv score table"),
+        ([runs, "--out", tmp_path / "notes.txt"], "notes.txt is a file, not a folder"),
+        ([runs, "--out", "/proc/eval_stats_out"], "--out /proc/eval_stats_out: cannot write"),
+        ([runs, "--pattern", "(?P<env_id>.+)"], "no named group (?P<algorithm>...), (?P<seed>"),
+        ([runs, "--tag", "eval/mean_reward"], "no run logs --tag eval/mean_reward"),
+        ([tmp_path / "no_seed.csv"], "no_seed.csv: no column seed"),
+        ([tmp_path / "words.csv"], "words.csv line 3: needs an env_id"),
+        ([tmp_path / "empty.csv"], "empty.csv: no rows"),
+    ]
+    for args, message in cases:
+        assert_user_error(run_cli(*args, "--no-plots", "--reps", 10), message)
+
+
+def test_help_reads_well():
+    result = run_cli("--help")
+    assert result.returncode == 0
+    assert "[FOLDER|CSV ...]" in result.stdout and "--random-score ENV=VALUE" in result.stdout
+    assert "[[STR" not in result.stdout and "(default: )" not in result.stdout
+    assert "never inside a run" in result.stdout  # the --out rule
+
+
+def test_score_tables_round_trip(cli_run):
+    """scores.csv is itself a score table: read back, it gives the same statistics."""
+    runs = es.read_score_table(cli_run["out"] / "scores.csv", None, None)
+    assert len(runs) == len(cli_run["rows"])
+    stats, _ = es.analyse(runs, es.parse_references([], []), 400, 1)
+    for entry in stats["groups"]:
+        original = group(cli_run["stats"], entry["env_id"], entry["algorithm"])
+        assert entry["metrics"]["iqm"]["point"] == original["metrics"]["iqm"]["point"]
+    # Constants stand in for missing columns.
+    table = cli_run["out"].parent.parent / "one.csv"
+    table.write_text("seed,score\n0,1.5\n1,2.5\n")
+    runs = es.read_score_table(table, "CartPole-v1", "ppo")
+    assert [(r.env_id, r.algorithm, r.seed, r.score) for r in runs] == [
+        ("CartPole-v1", "ppo", 0, 1.5),
+        ("CartPole-v1", "ppo", 1, 2.5),
+    ]
+
+
+def captured_plots(monkeypatch, stats, runs, tmp_path):
+    """write_plots' figures, by file name, without rendering them."""
+    figures = {}
+    monkeypatch.setattr(es, "save", lambda figure, path: figures.setdefault(path.name, figure))
+    es.write_plots(stats, runs, tmp_path, seed=1)
+    return figures
+
+
+def test_expected_return_curves_and_plot_labels(tmp_path, monkeypatch):
+    """--tag charts/expected_return: scored from the last report, drawn under its own name."""
+    for seed in range(2):
+        writer = SummaryWriter(str(tmp_path / f"WindyGrid-v0__a2c__{seed}__{seed}"))
+        for step, value in enumerate([-90.0, -20.0, 40.0 + seed]):
+            writer.add_scalar("charts/expected_return", value, 1000 * step)
+        writer.close()
+    writer = SummaryWriter(str(tmp_path / "WindyGrid-v0__reinforce__0__0"))
+    writer.add_scalar("charts/expected_return", 10.0, 0)
+    writer.close()
+    found = es.find_runs([str(tmp_path)], tmp_path / "_stats")
+    runs, _, _ = es.collect_runs(found, tag="charts/expected_return")
+    assert sorted(r.score for r in runs) == [10.0, 40.0, 41.0]
+    stats, _ = es.analyse(runs, es.parse_references([], []), 200, 1)
+    figures = captured_plots(monkeypatch, stats, runs, tmp_path)
+    curves = figures["learning_curves_WindyGrid-v0.png"]
+    assert curves.axes[0].get_ylabel() == "charts/expected_return"
+    labels = [line.get_label() for line in curves.axes[0].get_lines()]
+    assert labels == ["a2c (IQM of 2 seeds)", "reinforce (1 seed)"]
+    assert "bands" in curves._suptitle.get_text()
+
+
+def test_plots_with_one_run_per_algorithm(tmp_path, monkeypatch):
+    runs = [
+        es.ScoredRun("CartPole-v1", name, 0, "x", score, "eval/mean_reward")
+        for name, score in (("ppo", 500.0), ("a2c", 480.0))
+    ]
+    stats, notes = es.analyse(runs, es.parse_references([], []), 200, 1)
+    assert "2 groups have 3 runs or fewer" in notes[0]
+    figures = captured_plots(monkeypatch, stats, runs, tmp_path)
+    profile = figures["performance_profile.png"].axes[0]
+    assert "bands" not in profile.get_title()
+    # All runs near 100: the thresholds span the runs, not 0..100.
+    taus = stats["performance_profile"]["tau"]
+    assert 90 < taus[0] < 96 and 100 <= taus[-1] < 102
+    (improvement,) = figures["probability_of_improvement.png"].axes
+    assert [text.get_text() for text in improvement.texts] == ["1.00, 1 run"]
+    stats, _ = es.analyse(runs, es.parse_references([], []), 200, 1, tau=(0.0, 150.0))
+    assert stats["performance_profile"]["tau"][::50] == [0.0, 75.0, 150.0]
 
 
 @pytest.mark.parametrize(
@@ -475,6 +721,10 @@ def test_cli_errors_are_one_clear_line(tmp_path):
         ({"seed": -1}, "--seed must be non-negative"),
         ({"tag": ""}, "--tag must not be empty"),
         ({"random_score": ("X-v0=1",)}, "X-v0 has one reference score"),
+        ({"env_id": " "}, "--env-id must not be empty"),
+        ({"inputs": ()}, "give at least one runs folder"),
+        ({"tau": (50.0, 10.0)}, "--tau expects LOW HIGH"),
+        ({"tau": (0.0, float("nan"))}, "--tau expects LOW HIGH"),
     ],
 )
 def test_flag_validation(flags, message):
