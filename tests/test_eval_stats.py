@@ -730,3 +730,48 @@ def test_plots_with_one_run_per_algorithm(tmp_path, monkeypatch):
 def test_flag_validation(flags, message):
     with pytest.raises(SystemExit, match=message):
         es.validate(es.Args(**flags))
+
+
+def test_stable_baselines3_runs_score_their_final_evaluation(tmp_path):
+    """A real client: SB3's PPO with tensorboard_log and an EvalCallback, scored by the
+    README's command; each run's score is the final evaluation's mean as SB3 logged it."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    logged, threads = {}, torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks: threads only contend
+    for seed in range(2):
+        model = PPO(
+            "MlpPolicy",
+            "CartPole-v1",
+            n_steps=128,
+            batch_size=64,
+            n_epochs=1,
+            seed=seed,
+            device="cpu",
+            tensorboard_log=str(tmp_path / "sb3_logs" / "CartPole-v1"),
+        )
+        evaluation = EvalCallback(
+            Monitor(gym.make("CartPole-v1")),
+            eval_freq=200,
+            n_eval_episodes=2,
+            log_path=str(tmp_path / f"evaluations_{seed}"),
+            verbose=0,
+        )
+        model.learn(600, callback=evaluation, tb_log_name="PPO")
+        logged[seed + 1] = evaluation.last_mean_reward  # SB3 counts runs PPO_1, PPO_2, ...
+        assert len(evaluation.evaluations_results) == 3  # the score must pick the last
+    torch.set_num_threads(threads)
+    result = run_cli(tmp_path / "sb3_logs", "--tag", "eval/mean_reward", "--reps", 200)
+    assert result.returncode == 0, result.stderr
+    with open(tmp_path / "sb3_logs" / "_stats" / "scores.csv") as file:
+        rows = list(csv.DictReader(file))
+    assert {(r["env_id"], r["algorithm"], r["tag"]) for r in rows} == {
+        ("CartPole-v1", "PPO", "eval/mean_reward")
+    }
+    scores = {int(r["seed"]): float(r["score"]) for r in rows}
+    assert scores == pytest.approx(logged, rel=1e-6)  # TensorBoard keeps float32
+    assert "### aggregate" in result.stdout  # CartPole's references apply to SB3's tag too
