@@ -10,11 +10,13 @@ one or several target returns, reporting the D4RL normalised score with IQM and 
 interval.
 """
 
+import math
 import os
 import pickle
 import random
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
 import gymnasium as gym
 import huggingface_hub
@@ -25,6 +27,7 @@ import torch.nn.functional as F
 import transformers
 import tyro
 from huggingface_hub import constants as hub_constants
+from huggingface_hub.utils import HFValidationError, validate_repo_id
 from matplotlib.figure import Figure
 from torch.utils.tensorboard import SummaryWriter
 from transformers import DecisionTransformerModel
@@ -39,7 +42,7 @@ class Args:
     torch_deterministic: bool = True
     """sets `torch.backends.cudnn.deterministic`"""
     cuda: bool = True
-    """run the model on the GPU when one is available"""
+    """if toggled, use CUDA when it is available"""
     env_id: str = "Hopper-v5"
     """Gymnasium Hopper version for the closed loop (the D4RL hopper normalisation applies)"""
     model: str = "edbeeching/decision-transformer-gym-hopper-medium"
@@ -48,8 +51,10 @@ class Args:
     """file in `--dataset-repo` on the Hub, or a local D4RL-format pickle of trajectory dicts"""
     dataset_repo: str = "edbeeching/decision_transformer_gym_replay"
     """Hub dataset repository that holds `--dataset`"""
-    cache_dir: str | None = None
-    """Hugging Face cache folder (default: the Hub's own); with HF_HUB_OFFLINE=1 only it is read"""
+    cache_dir: Annotated[
+        str | None, tyro.conf.arg(metavar="FOLDER", help_behavior_hint="(default: the Hub's own)")
+    ] = None
+    """Hugging Face cache folder; with HF_HUB_OFFLINE=1 only it is read"""
     context: int = 20
     """context length K: timesteps the model sees (the checkpoint was trained with 20)"""
     return_scale: float = 1000.0
@@ -88,9 +93,50 @@ def normalized_score(episode_return):
     return 100.0 * (episode_return - D4RL_HOPPER_RANDOM) / (D4RL_HOPPER_EXPERT - D4RL_HOPPER_RANDOM)
 
 
-def is_local_path(name):
-    """Whether a --model/--dataset value names a local path rather than something on the Hub."""
-    return os.path.exists(name) or name.startswith(("/", ".", "~"))
+def check_args(args):
+    # nan passes every range check below (each comparison is False), so refuse it first
+    not_finite = [
+        f"--{name.replace('_', '-')} must be a finite number"
+        for name, value in vars(args).items()
+        if isinstance(value, float | tuple)
+        and not all(math.isfinite(v) for v in (value if isinstance(value, tuple) else [value]))
+    ]
+    if not_finite:
+        raise SystemExit("error: " + "; ".join(not_finite))
+    problems = [
+        message
+        for bad, message in [
+            (not args.env_id.startswith("Hopper-"),
+             f"--env-id must be a Hopper version, got {args.env_id}"),
+            (args.seed < 0, "--seed must be >= 0"),
+            (args.context < 1, "--context must be at least 1"),
+            (args.return_scale <= 0, "--return-scale must be > 0"),
+            (args.horizon < 1, "--horizon must be at least 1"),
+            (args.episodes < 1, "--episodes must be at least 1"),
+            (not args.target_return, "--target-return needs at least one value"),
+            (args.max_episode_steps < 1, "--max-episode-steps must be at least 1"),
+        ]
+        if bad
+    ]  # fmt: skip
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def is_local_path(name, kind):
+    """Whether a --model (kind "model") or --dataset value names a local path rather than
+    something on the Hub: it exists, starts like a path (/ . ~), or cannot be a Hub name. A
+    model's Hub id is 'name' or 'owner/name', so path/to/saved_model is a folder; a dataset file
+    inside a Hub repository may hold slashes (the default data/hopper-medium-v2.pkl does)."""
+    if os.path.exists(name) or name.startswith(("/", ".", "~")):
+        return True
+    if os.sep != "/" and os.sep in name:  # Windows separators never appear in a Hub name
+        return True
+    if kind == "model":
+        try:
+            validate_repo_id(name)
+        except HFValidationError:
+            return True
+    return False
 
 
 def describe(error):
@@ -122,7 +168,7 @@ def cache_name(cache_dir):
 def load_model(name, cache_dir=None):
     """DecisionTransformerModel from a local folder or a Hub id (cached); one-line SystemExit."""
     hint = "pass local paths: --model FOLDER (written by save_pretrained) --dataset FILE.pkl"
-    local = is_local_path(name)
+    local = is_local_path(name, "model")
     if local:
         path, kwargs = os.path.expanduser(name), {}
         if not os.path.isdir(path):
@@ -155,7 +201,7 @@ def load_model(name, cache_dir=None):
 
 def load_dataset(name, repo_id, cache_dir=None):
     """List of trajectory dicts from a local pickle or a Hub dataset file; one-line SystemExit."""
-    if is_local_path(name):
+    if is_local_path(name, "dataset"):
         path = os.path.expanduser(name)
         if not os.path.isfile(path):
             raise SystemExit(f"error: dataset file not found: {name}; pass --dataset FILE.pkl")
@@ -173,8 +219,8 @@ def load_dataset(name, repo_id, cache_dir=None):
             why = reason or describe(e)
             raise SystemExit(
                 f"error: could not fetch '{name}' from Hub dataset '{repo_id}' ({why}) nor from "
-                f"the cache {cache_name(cache_dir)}; pass a local D4RL-format pickle: "
-                "--dataset FILE.pkl (and --model FOLDER)"
+                f"the cache {cache_name(cache_dir)}, and there is no local file {name}; pass a "
+                "local D4RL-format pickle: --dataset FILE.pkl (and --model FOLDER)"
             ) from None
     try:
         with open(path, "rb") as f:
@@ -487,20 +533,7 @@ def fmt(x):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    if not args.env_id.startswith("Hopper-"):
-        raise SystemExit(f"error: --env-id must be a Hopper version, got {args.env_id}")
-    for flag, value in [
-        ("context", args.context),
-        ("horizon", args.horizon),
-        ("episodes", args.episodes),
-        ("max-episode-steps", args.max_episode_steps),
-    ]:
-        if value < 1:
-            raise SystemExit(f"error: --{flag} must be at least 1, got {value}")
-    if args.return_scale <= 0:
-        raise SystemExit(f"error: --return-scale must be positive, got {args.return_scale}")
-    if not args.target_return:
-        raise SystemExit("error: --target-return needs at least one value")
+    check_args(args)
 
     # The checkpoint's GPT-2 config carries bos/eos token ids outside its 1-word vocabulary,
     # which transformers warns about; its weight-loading bar would clutter stderr too.

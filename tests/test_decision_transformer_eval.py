@@ -1,3 +1,4 @@
+import dataclasses
 import os
 import pickle
 import shutil
@@ -6,17 +7,21 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import tyro
 from scripttools import assert_user_error, read_scalars, run_script
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
 from transformers.utils import logging as transformers_logging
 
 from decision_transformer_eval import (
+    Args,
     action_metrics,
     bootstrap_ci,
+    check_args,
     check_dataset,
     dataset_summary,
     iqm,
+    is_local_path,
     load_dataset,
     load_model,
     make_envs,
@@ -285,6 +290,68 @@ def test_load_errors(local, trajectories, tmp_path):
         check_dataset(wrong, 11, 3)
     with pytest.raises(SystemExit, match="not a dict with observations"):
         check_dataset([{"observations": np.zeros((5, 11))}], 11, 3)
+
+
+BAD_ARGS = [
+    (["--seed", "-1"], "--seed must be >= 0"),
+    (["--return-scale", "nan"], "--return-scale must be a finite number"),
+    (["--target-return", "3600", "inf"], "--target-return must be a finite number"),
+    (["--return-scale", "0"], "--return-scale must be > 0"),
+    (["--target-return"], "--target-return needs at least one value"),
+    (["--context", "0"], "--context must be at least 1"),
+    (["--episodes", "0", "--horizon", "0"], "--horizon must be at least 1; --episodes"),
+    (["--max-episode-steps", "0"], "--max-episode-steps must be at least 1"),
+    (["--env-id", "CartPole-v1"], "--env-id must be a Hopper version, got CartPole-v1"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD_ARGS)
+def test_bad_arguments_are_one_error_line(argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        check_args(tyro.cli(Args, args=argv))
+    text = str(exit_info.value)
+    assert text.startswith("error: ") and "\n" not in text and message in text
+
+
+def test_what_counts_as_a_local_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "here").mkdir()
+    for name in ["path/to/saved_model", "./model", "~/model", "/abs/model", "here", "a/b/"]:
+        assert is_local_path(name, "model"), name
+    for name in [HUB_MODEL, "gpt2", "owner/name"]:
+        assert not is_local_path(name, "model"), name
+    # A file inside a Hub dataset repository may hold slashes: only path-like starts are local.
+    assert not is_local_path(HUB_DATASET[1], "dataset")
+    assert is_local_path("./data/x.pkl", "dataset") and is_local_path("here", "dataset")
+
+
+def test_missing_local_model_folder_is_one_error_line(tmp_path, monkeypatch):
+    # The README's own example, run where no such folder exists: not a Hub id to validate.
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match="^error: model folder not found: path/to/saved_model;"):
+        load_model("path/to/saved_model")
+
+
+def test_missing_dataset_is_one_error_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr("decision_transformer_eval.hub_constants.HF_HUB_OFFLINE", True)
+    with pytest.raises(SystemExit) as exit_info:
+        load_dataset("path/to/x.pkl", "owner/data", cache_dir=str(tmp_path / "cache"))
+    text = str(exit_info.value)
+    assert text.startswith("error: could not fetch 'path/to/x.pkl'") and "\n" not in text
+    assert "there is no local file path/to/x.pkl" in text and "--dataset FILE.pkl" in text
+
+
+def test_help_prints_each_default_once_and_cuda_as_cleanrl(capsys):
+    with pytest.raises(SystemExit):
+        tyro.cli(Args, args=["--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text
+    assert text.count("(default:") == len(dataclasses.fields(Args))
+    assert "(default: the Hub's own)" in text
+    # CleanRL's convention: on by default, used only where CUDA is present.
+    assert Args().cuda is True and "if toggled, use CUDA when it is available" in text
 
 
 def test_plots_written(tmp_path):
