@@ -105,6 +105,7 @@ class WindyGrid(gym.Env):
             for s in range(num_states)
         }
         self.state = self.start_state
+        self.previous_state, self.last_action = None, None  # what render() draws of the last step
         self._uniforms = []  # wind draws taken from np_random in blocks, consumed in order
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -112,6 +113,7 @@ class WindyGrid(gym.Env):
         if seed is not None:
             self._uniforms = []  # a new seed starts a new stream
         self.state = self.start_state
+        self.previous_state, self.last_action = None, None
         return self.state, {"is_success": False}
 
     def step(self, action):
@@ -120,27 +122,48 @@ class WindyGrid(gym.Env):
             # numbers, in the same order, as one draw at a time.
             self._uniforms = self.np_random.random(1024).tolist()[::-1]
         outcome = bisect.bisect_left(self.wind_thresholds, self._uniforms.pop())
+        self.previous_state, self.last_action = self.state, action
         self.state = self._next[self.state][action][outcome]
         terminated = self._terminal[self.state]
         info = {"is_success": self.state == self.goal_state}
         return self.state, self._reward[self.state], terminated, False, info
 
     def render(self):
-        if self.render_mode == "ansi":
-            return grid_text(self, {self.state: "A"})
-        if self.render_mode == "rgb_array":
-            return self._rgb()
-        return None
+        state, previous, action = self.state, self.previous_state, self.last_action
+        return render_frame(self, self.render_mode, state, previous, action)
 
-    def _rgb(self, cell: int = 24) -> np.ndarray:
+    def frame(self, state: int, previous_state=None, action=None, cell: int = 24) -> np.ndarray:
+        """An RGB image of the grid with the agent in `state`, `cell` pixels a cell.
+
+        Lava is red, the goal green, the start grey, the agent blue. After a step the cell it
+        came from is light blue, and where the wind blew it off course the cell it meant to
+        enter is framed in yellow.
+        """
         colours = np.full((self.size * self.size, 3), 235, dtype=np.uint8)
         colours[self.start_state] = (190, 190, 190)
         colours[list(self.lava_states)] = (220, 70, 30)
         colours[self.goal_state] = (40, 170, 60)
-        colours[self.state] = (40, 90, 220)
+        if previous_state is not None:
+            colours[previous_state] = (160, 190, 245)
+        colours[state] = (40, 90, 220)
         image = colours.reshape(self.size, self.size, 3).repeat(cell, 0).repeat(cell, 1)
         image[::cell], image[:, ::cell] = 120, 120  # grid lines
+        intended = None if previous_state is None else self.next_state[previous_state, action, 2]
+        if intended is not None and intended != state:  # the wind blew the move off course
+            row, col = divmod(int(intended), self.size)
+            framed = image[row * cell : (row + 1) * cell, col * cell : (col + 1) * cell]
+            yellow = (250, 200, 0)
+            framed[:3], framed[-3:], framed[:, :3], framed[:, -3:] = yellow, yellow, yellow, yellow
         return image
+
+
+def render_frame(grid: WindyGrid, render_mode, state, previous_state, action):
+    """What `render()` returns for one grid: text, an RGB image, or None."""
+    if render_mode == "ansi":
+        return grid_text(grid, {state: "A"})
+    if render_mode == "rgb_array":
+        return grid.frame(state, previous_state, action)
+    return None
 
 
 def grid_text(grid: WindyGrid, marks: dict[int, str]) -> str:
@@ -163,17 +186,18 @@ class WindyGridVectorEnv(VectorEnv):
     resets that grid, ignores its action and returns reward 0, like `CartPoleVectorEnv`.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["ansi", "rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, max_episode_steps: int = 200, **grid_kwargs):
-        self.grid = WindyGrid(**grid_kwargs)
+        self.grid = WindyGrid(**grid_kwargs)  # checks the arguments, render_mode included
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.single_observation_space = self.grid.observation_space
         self.single_action_space = self.grid.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.render_mode = None
+        self.render_mode = self.grid.render_mode
         self.state = np.full(num_envs, self.grid.start_state)
+        self.previous_state, self.last_actions = None, None  # for render()
         self.elapsed = np.zeros(num_envs, dtype=np.int64)
         self.prev_done = np.zeros(num_envs, dtype=bool)
         self._every_env = np.ones(num_envs, dtype=bool)  # every grid reports is_success
@@ -184,11 +208,13 @@ class WindyGridVectorEnv(VectorEnv):
         self.state[:] = self.grid.start_state
         self.elapsed[:] = 0
         self.prev_done[:] = False
+        self.previous_state, self.last_actions = None, None
         return self.state.copy(), {}
 
     def step(self, actions):
         # searchsorted (side="left") counts the thresholds below each draw, as bisect_left does
         outcome = self._wind_thresholds.searchsorted(self.np_random.random(self.num_envs))
+        self.previous_state, self.last_actions = self.state, actions
         self.state = self.grid.next_state[self.state, actions, outcome]
         self.elapsed += 1
         reward = self.grid.reward[self.state]
@@ -203,6 +229,22 @@ class WindyGridVectorEnv(VectorEnv):
         self.prev_done = terminated | truncated
         info = {"is_success": self.state == self.grid.goal_state, "_is_success": self._every_env}
         return self.state.copy(), reward, terminated, truncated, info
+
+    def render(self):
+        """One frame per grid, as Gymnasium's vector envs do (a restarted grid shows no move)."""
+        if self.render_mode is None:
+            return None
+        moved = self.previous_state is not None
+        return tuple(
+            render_frame(
+                self.grid,
+                self.render_mode,
+                self.state[i],
+                self.previous_state[i] if moved and self.elapsed[i] else None,
+                self.last_actions[i] if moved and self.elapsed[i] else None,
+            )
+            for i in range(self.num_envs)
+        )
 
 
 def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | VectorEnv:

@@ -7,6 +7,7 @@ FrozenLake-v1, CliffWalking-v1, Taxi-v4); where the env exposes its transition m
 the greedy policy's exact expected return is computed beside the optimum.
 """
 
+import io
 import math
 import os
 import random
@@ -19,6 +20,8 @@ import gymnasium as gym
 import numpy as np
 import tyro
 from matplotlib.figure import Figure
+from PIL import Image
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -30,6 +33,16 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
+    video_episodes: int = 3
+    """how many greedy episodes to record with --capture-video"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (discrete observations and actions)"""
     total_episodes: int = 3000
@@ -78,6 +91,7 @@ def check_args(args: Args) -> None:
             (not 0 <= args.end_e <= args.start_e <= 1, "need 0 <= --end-e <= --start-e <= 1"),
             (args.exploration_decay < 0, "--exploration-decay must be >= 0"),
             (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
+            (args.video_episodes < 1, "--video-episodes must be at least 1"),
             (
                 args.max_episode_steps is not None and args.max_episode_steps < 1,
                 "--max-episode-steps must be at least 1",
@@ -93,11 +107,11 @@ def check_args(args: Args) -> None:
         raise SystemExit("error: " + "; ".join(problems))
 
 
-def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
+def make_env(env_id: str, max_episode_steps: int | None, render_mode: str | None = None) -> gym.Env:
     spec = gym.spec(env_id) if env_id in gym.registry else None
     if max_episode_steps is None and spec is not None and spec.max_episode_steps is None:
         max_episode_steps = 1000  # a greedy policy may circle forever without a cap
-    env = envs.make(env_id, max_episode_steps=max_episode_steps)
+    env = envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode)
     if not (
         isinstance(env.observation_space, gym.spaces.Discrete)
         and isinstance(env.action_space, gym.spaces.Discrete)
@@ -213,6 +227,58 @@ def evaluate(env: gym.Env, q_table: np.ndarray, episodes: int, seed: int):
     return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
 
 
+def check_can_record(env: gym.Env) -> None:
+    """Before any training: stop with one line where no video could be recorded."""
+    try:
+        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
+
+        env.reset()
+        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
+    except (ImportError, gym.error.DependencyNotInstalled) as error:
+        raise SystemExit(f"error: --capture-video: {error}") from None
+
+
+def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
+    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
+
+    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
+    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
+    changes no logged number.
+    """
+    env = gym.wrappers.RecordVideo(
+        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
+    )
+    videos = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        frames, done = [env.render()], False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(act(obs))
+            frames.append(env.render())
+            done = terminated or truncated
+        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
+    env.close()
+    return videos
+
+
+def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
+    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
+
+    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
+    """
+    # a fast palette per frame: PIL's default adaptive one takes twice as long
+    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
+    gif = io.BytesIO()
+    images[0].save(
+        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+    )
+    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
+                          encoded_image_string=gif.getvalue())  # fmt: skip
+    writer._get_file_writer().add_summary(
+        Summary(value=[Summary.Value(tag=tag, image=image)]), step
+    )
+
+
 def visited_states(q_table: np.ndarray) -> np.ndarray:
     """The states whose Q values were ever updated: the agent acted from them.
 
@@ -245,8 +311,16 @@ def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray) -> Figure:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise SystemExit("error: --track needs wandb: pip install wandb") from None
     env = make_env(args.env_id, args.max_episode_steps)
     eval_env = make_env(args.env_id, args.max_episode_steps)
+    if args.capture_video:
+        video_env = make_env(args.env_id, args.max_episode_steps, render_mode="rgb_array")
+        check_can_record(video_env)
     num_states, num_actions = env.observation_space.n, env.action_space.n
     if args.load_model is not None:
         saved_table = load_q_table(args.load_model, num_states, num_actions)
@@ -274,6 +348,16 @@ if __name__ == "__main__":
             unix_time += 1
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
+            config=vars(args),
+            name=os.path.basename(run_dir),
+            dir=run_dir,
+            save_code=True,
+        )
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -371,6 +455,17 @@ if __name__ == "__main__":
         figure = value_heatmap(grid, q_table)
         figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
         writer.add_figure("eval/value_heatmap", figure, global_step)
+    if args.capture_video:
+        videos = record_videos(
+            video_env, lambda obs: int(q_table[obs].argmax()),
+            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
+        )  # fmt: skip
+        fps = video_env.metadata.get("render_fps", 30)
+        for episode, (_, frames) in enumerate(videos):
+            add_video(writer, "eval/video", frames, episode, fps)
+        if args.track:
+            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
+        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
     if args.save_model:
         np.save(os.path.join(run_dir, "q_table.npy"), q_table)
         print(f"model saved to {os.path.join(run_dir, 'q_table.npy')}")
@@ -378,6 +473,8 @@ if __name__ == "__main__":
     env.close()
     eval_env.close()
     writer.close()
+    if args.track:
+        wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
     print(
         "summary "
