@@ -10,6 +10,7 @@ must be Discrete. Where the env exposes its transition model `P`, the greedy pol
 expected return is computed beside the optimum.
 """
 
+import io
 import math
 import os
 import random
@@ -25,6 +26,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from matplotlib.figure import Figure
+from PIL import Image
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -36,6 +39,16 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
+    video_episodes: int = 3
+    """how many greedy episodes to record with --capture-video"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
@@ -44,7 +57,7 @@ class Args:
     """the id of the environment (Discrete actions; Discrete or Box observations)"""
     total_timesteps: int = 30_000
     """total environment steps of training"""
-    learning_rate: float = 3e-4
+    learning_rate: float = 5e-4
     """the learning rate of the Adam optimizer"""
     buffer_size: int = 30_000
     """the replay memory buffer size"""
@@ -52,7 +65,7 @@ class Args:
     """the discount factor gamma"""
     tau: float = 1.0
     """the target network update rate (1: a hard copy)"""
-    target_network_frequency: int = 500
+    target_network_frequency: int = 100
     """the timesteps it takes to update the target network"""
     batch_size: int = 64
     """the batch size of samples from the replay memory"""
@@ -64,7 +77,7 @@ class Args:
     """the fraction of `total_timesteps` it takes from start_e to go end_e"""
     learning_starts: int = 1000
     """timestep to start learning"""
-    train_frequency: int = 4
+    train_frequency: int = 2
     """the frequency of training, in environment steps"""
     gradient_steps: int = 1
     """gradient steps at each training"""
@@ -126,6 +139,7 @@ def check_args(args: Args) -> None:
             ),
             (args.max_grad_norm <= 0, "--max-grad-norm must be > 0"),
             (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
+            (args.video_episodes < 1, "--video-episodes must be at least 1"),
             (args.eval_interval < 0, "--eval-interval must be >= 0"),
             (args.interval_eval_episodes < 1, "--interval-eval-episodes must be at least 1"),
             (
@@ -143,11 +157,11 @@ def check_args(args: Args) -> None:
         raise SystemExit("error: " + "; ".join(problems))
 
 
-def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
+def make_env(env_id: str, max_episode_steps: int | None, render_mode: str | None = None) -> gym.Env:
     spec = gym.spec(env_id) if env_id in gym.registry else None
     if max_episode_steps is None and spec is not None and spec.max_episode_steps is None:
         max_episode_steps = 1000  # a greedy policy may circle forever without a cap
-    env = envs.make(env_id, max_episode_steps=max_episode_steps)
+    env = envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode)
     if not (
         isinstance(env.observation_space, gym.spaces.Discrete | gym.spaces.Box)
         and isinstance(env.action_space, gym.spaces.Discrete)
@@ -341,6 +355,58 @@ def evaluate(env: gym.Env, q_network: QNetwork, episodes: int, seed: int, device
     return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
 
 
+def check_can_record(env: gym.Env) -> None:
+    """Before any training: stop with one line where no video could be recorded."""
+    try:
+        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
+
+        env.reset()
+        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
+    except (ImportError, gym.error.DependencyNotInstalled) as error:
+        raise SystemExit(f"error: --capture-video: {error}") from None
+
+
+def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
+    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
+
+    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
+    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
+    changes no logged number.
+    """
+    env = gym.wrappers.RecordVideo(
+        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
+    )
+    videos = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        frames, done = [env.render()], False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(act(obs))
+            frames.append(env.render())
+            done = terminated or truncated
+        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
+    env.close()
+    return videos
+
+
+def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
+    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
+
+    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
+    """
+    # a fast palette per frame: PIL's default adaptive one takes twice as long
+    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
+    gif = io.BytesIO()
+    images[0].save(
+        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+    )
+    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
+                          encoded_image_string=gif.getvalue())  # fmt: skip
+    writer._get_file_writer().add_summary(
+        Summary(value=[Summary.Value(tag=tag, image=image)]), step
+    )
+
+
 def visited_states(buffer: ReplayBuffer, num_states: int) -> np.ndarray:
     """The states the agent acted from, as far as the replay buffer still holds them.
 
@@ -371,10 +437,18 @@ def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray, visited: np.ndarray
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise SystemExit("error: --track needs wandb: pip install wandb") from None
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     env = make_env(args.env_id, args.max_episode_steps)
     eval_env = make_env(args.env_id, args.max_episode_steps)
+    if args.capture_video:
+        video_env = make_env(args.env_id, args.max_episode_steps, render_mode="rgb_array")
+        check_can_record(video_env)
     obs_space, num_actions = env.observation_space, env.action_space.n
 
     random.seed(args.seed)
@@ -406,6 +480,16 @@ if __name__ == "__main__":
             unix_time += 1
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
+            config=vars(args),
+            name=os.path.basename(run_dir),
+            dir=run_dir,
+            save_code=True,
+        )
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -537,6 +621,17 @@ if __name__ == "__main__":
         figure = value_heatmap(grid, q_table, visited)
         figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
         writer.add_figure("eval/value_heatmap", figure, global_step)
+    if args.capture_video:
+        videos = record_videos(
+            video_env, lambda obs: greedy_action(q_network, obs, device),
+            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
+        )  # fmt: skip
+        fps = video_env.metadata.get("render_fps", 30)
+        for episode, (_, frames) in enumerate(videos):
+            add_video(writer, "eval/video", frames, episode, fps)
+        if args.track:
+            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
+        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
     if args.save_model:
         torch.save(q_network.state_dict(), os.path.join(run_dir, "q_network.pt"))
         print(f"model saved to {os.path.join(run_dir, 'q_network.pt')}")
@@ -544,6 +639,8 @@ if __name__ == "__main__":
     env.close()
     eval_env.close()
     writer.close()
+    if args.track:
+        wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
     print(
         "summary "

@@ -4,10 +4,12 @@ import inspect
 import os
 
 import gymnasium as gym
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
 from scripttools import assert_user_error, read_scalars, run_in_process, run_script
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs  # noqa: F401  (registers WindyGrid-v0)
 import qlearning_tabular
@@ -141,7 +143,8 @@ def small_run(tmp_path_factory):
     flags = ["--total-timesteps", "3000", "--learning-starts", "500", "--eval-episodes", "20",
              "--seed", "3", "--runs-dir", str(runs)]  # fmt: skip
     trained = run_in_process("dqn.py", *flags, "--save-model")
-    again = run_in_process("dqn.py", *flags)
+    # the same seed again, recording videos: no logged number may change
+    again = run_in_process("dqn.py", *flags, "--capture-video", "--video-episodes", "2")
     model = os.path.join(trained.summary["run_dir"], "q_network.pt")
     reloaded = run_in_process("dqn.py", *flags, "--load-model", model)
     return trained, again, reloaded
@@ -194,10 +197,28 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
 def test_same_seed_same_numbers_in_a_new_folder(small_run):
     first, second, _ = small_run
     assert first.summary["run_dir"] != second.summary["run_dir"]
+    timed = {"charts/SPS", "charts/train_seconds"}
     logs = [read_scalars(r.summary["run_dir"]) for r in (first, second)]
-    for tag in ["charts/episodic_return", "losses/td_loss", "losses/q_values"]:
-        assert logs[0][tag] == logs[1][tag]
-    assert first.summary["eval_expected_return"] == second.summary["eval_expected_return"]
+    assert [{k: v for k, v in log.items() if k not in timed} for log in logs[1:]] == [
+        {k: v for k, v in logs[0].items() if k not in timed}
+    ]
+    for key in ["eval_mean_return", "eval_success_rate", "eval_expected_return"]:
+        assert first.summary[key] == second.summary[key]
+
+
+def test_capture_video_records_the_greedy_episodes(small_run):
+    _, recorded, _ = small_run
+    run_dir = recorded.summary["run_dir"]
+    videos = sorted(os.listdir(os.path.join(run_dir, "videos")))
+    assert videos == ["greedy-episode-0.mp4", "greedy-episode-1.mp4"]
+    # the recording env is seeded like the evaluation: its first episode is the first one logged
+    first_length = len(iio.imread(os.path.join(run_dir, "videos", videos[0]))) - 1
+    returns = [value for _, value in read_scalars(run_dir)["eval/episodic_return"]]
+    # -1 a step, except the last into the goal (+100) or lava (-50); or cut off at 200 steps
+    assert returns[0] in (101 - first_length, -49 - first_length, -first_length)
+    events = EventAccumulator(run_dir, size_guidance={"images": 0})
+    events.Reload()
+    assert [gif.step for gif in events.Images("eval/video")] == [0, 1]
 
 
 def test_saved_model_evaluates_again_without_training(small_run):
