@@ -45,7 +45,7 @@ import os
 import re
 import struct
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -56,6 +56,7 @@ import numpy as np
 import tyro
 from google.protobuf.message import DecodeError
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 from tensorboard.compat.proto import event_pb2
 from tensorboard.util import tensor_util
 
@@ -576,31 +577,72 @@ def resample_counts(rng: np.random.Generator, n: int, reps: int) -> np.ndarray:
     return np.bincount(draws.ravel(), minlength=reps * n).reshape(reps, n)
 
 
+def bootstrap_all(
+    estimates: Sequence[tuple[Sequence[Hashable], Callable[[list[np.ndarray]], np.ndarray]]],
+    sizes: dict[Hashable, int],
+    reps: int,
+    rngs: dict[Hashable, np.random.Generator],
+) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
+    """Point estimates and stratified percentile bootstrap intervals of several statistics.
+
+    Each estimate names its strata (keys of sizes: one algorithm's runs on one task) and maps
+    one (r, n_i) counts matrix per stratum to an array with r rows. A stratum's counts are
+    drawn once per block of reps, from its own generator, and shared by every estimate over
+    it (its group, its algorithm's aggregate, the pairs that hold it): each estimate is still
+    resampled stratum by stratum, and adding a run to one group changes no other group's
+    draws. The interval is None when every stratum of an estimate has a single run.
+    """
+    points = [
+        statistic([np.ones((1, sizes[k]), np.int64) for k in keys])[0]
+        for keys, statistic in estimates
+    ]
+    varying = [i for i, (keys, _) in enumerate(estimates) if max(sizes[k] for k in keys) > 1]
+    needed = [k for k in sizes if any(k in estimates[i][0] for i in varying)]
+    draws: dict[int, list[np.ndarray]] = {i: [] for i in varying}
+    # Blocks of reps keep the working arrays in cache: about twice as fast as one block.
+    for done in range(0, reps, REPS_BLOCK):
+        block = {
+            k: resample_counts(rngs[k], sizes[k], min(REPS_BLOCK, reps - done)) for k in needed
+        }
+        for i in varying:
+            keys, statistic = estimates[i]
+            draws[i].append(statistic([block[k] for k in keys]))
+    results = []
+    for i, point in enumerate(points):
+        if i in draws:
+            results.append((point, *percentile_interval(np.concatenate(draws[i]))))
+        else:
+            results.append((point, None, None))
+    return results
+
+
+def percentile_interval(draws: np.ndarray) -> np.ndarray:
+    """The central CONFIDENCE interval of each column: np.percentile's linear method, from one
+    sort, which is 2.5 times faster than its partitions at 50,000 reps."""
+    tail = (1 - CONFIDENCE) / 2
+    ordered = np.sort(draws, axis=0)
+    position = np.array([tail, 1 - tail]) * (len(draws) - 1)
+    below = np.floor(position).astype(int)
+    above = np.minimum(below + 1, len(draws) - 1)
+    weight = (position - below).reshape(-1, *[1] * (draws.ndim - 1))
+    return ordered[below] + weight * (ordered[above] - ordered[below])
+
+
 def bootstrap(
     statistic: Callable[[list[np.ndarray]], np.ndarray],
     sizes: Sequence[int],
     reps: int,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Point estimate and stratified percentile bootstrap interval of a statistic.
-
-    statistic maps one (r, n_i) counts matrix per stratum to an array with r rows. Each
-    stratum (a task, or one algorithm's runs on a task) is resampled independently. The
-    interval is None when every stratum has a single run: resampling cannot vary anything.
-    """
-    point = statistic([np.ones((1, n), dtype=np.int64) for n in sizes])[0]
-    if max(sizes) == 1:
-        return point, None, None
-    # Blocks of reps keep the working arrays in cache: about twice as fast as one block.
-    draws = np.concatenate(
-        [
-            statistic([resample_counts(rng, n, min(REPS_BLOCK, reps - done)) for n in sizes])
-            for done in range(0, reps, REPS_BLOCK)
-        ]
+    """One statistic over strata of the given sizes, all drawn from one generator."""
+    strata = range(len(sizes))
+    (result,) = bootstrap_all(
+        [(strata, statistic)],
+        dict(zip(strata, sizes, strict=True)),
+        reps,
+        dict.fromkeys(strata, rng),
     )
-    tail = 100 * (1 - CONFIDENCE) / 2
-    low, high = np.percentile(draws, [tail, 100 - tail], axis=0)
-    return point, low, high
+    return result
 
 
 def weighted_mean(values: np.ndarray, weights: np.ndarray, total: int) -> np.ndarray:
@@ -610,24 +652,32 @@ def weighted_mean(values: np.ndarray, weights: np.ndarray, total: int) -> np.nda
     (a zero-width interval), whatever order the floating-point sum takes.
     """
     reference = values[0]
-    return reference + (weights * (values - reference)).sum(axis=1) / total
+    centred = values - reference
+    # A matrix product (BLAS) for (r, n) weights: several times faster than multiply and sum.
+    sums = (
+        weights @ centred if weights.ndim == 2 else np.einsum("rn...,n...->r...", weights, centred)
+    )
+    return reference + sums / total
 
 
-def positional_mean(values: np.ndarray, counts: np.ndarray, low: int, high: int) -> np.ndarray:
+def positional_mean(
+    values: np.ndarray, counts: np.ndarray, low: int, high: int, cumulative=None
+) -> np.ndarray:
     """Mean of positions [low, high) of each sorted resample, from sorted values and counts.
 
     Copy k of the j-th smallest value sits at position cum_{j-1} + k of the sorted resample,
     so clipping the cumulative counts to [low, high) gives each value's weight without sorting
     any resample. IQM: positions [n/4, n - n/4) (scipy's trim_mean(0.25)); median: the middle.
     """
-    cumulative = np.cumsum(counts, axis=1)
+    if cumulative is None:
+        cumulative = np.cumsum(counts, axis=1)
     weights = np.clip(cumulative, low, high) - np.clip(cumulative - counts, low, high)
     return weighted_mean(values, weights, high - low)
 
 
-def iqm_of_sorted(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+def iqm_of_sorted(values: np.ndarray, counts: np.ndarray, cumulative=None) -> np.ndarray:
     cut = int(0.25 * len(values))  # trim_mean's int(proportiontocut * n)
-    return positional_mean(values, counts, cut, len(values) - cut)
+    return positional_mean(values, counts, cut, len(values) - cut, cumulative)
 
 
 def summary_metrics(
@@ -642,13 +692,17 @@ def summary_metrics(
     task_means = np.stack(
         [weighted_mean(x, c, len(x)) for x, c in zip(task_scores, counts, strict=True)], axis=1
     )
-    pooled = np.concatenate(task_scores)
-    order = np.argsort(pooled, kind="stable")
-    pooled, pooled_counts = pooled[order], np.concatenate(counts, axis=1)[:, order]
-    iqm = iqm_of_sorted(pooled, pooled_counts)
+    if len(task_scores) == 1:  # already sorted
+        pooled, pooled_counts = task_scores[0], counts[0]
+    else:
+        pooled = np.concatenate(task_scores)
+        order = np.argsort(pooled, kind="stable")
+        pooled, pooled_counts = pooled[order], np.concatenate(counts, axis=1)[:, order]
+    cumulative = np.cumsum(pooled_counts, axis=1)
+    iqm = iqm_of_sorted(pooled, pooled_counts, cumulative)
     if len(task_scores) == 1:
         n = len(pooled)
-        median = positional_mean(pooled, pooled_counts, (n - 1) // 2, n // 2 + 1)
+        median = positional_mean(pooled, pooled_counts, (n - 1) // 2, n // 2 + 1, cumulative)
     else:
         median = np.median(task_means, axis=1)
     if gamma is None:
@@ -707,14 +761,9 @@ def estimate(point, low, high) -> dict:
     return {"point": number(point), "ci_low": number(low), "ci_high": number(high)}
 
 
-def metric_intervals(
-    task_scores: Sequence[np.ndarray], gamma: float | None, reps: int, rng: np.random.Generator
-) -> tuple[dict, bool]:
-    """The four metrics with intervals, and whether the interval is degenerate (one run each)."""
-    sizes = [len(x) for x in task_scores]
-    point, low, high = bootstrap(
-        lambda counts: summary_metrics(task_scores, counts, gamma), sizes, reps, rng
-    )
+def metric_entries(result: tuple) -> tuple[dict, bool]:
+    """The four metrics as point and interval, and whether the interval is degenerate."""
+    point, low, high = result
     degenerate = low is None
     metrics = {
         name: estimate(point[i], None if degenerate else low[i], None if degenerate else high[i])
@@ -739,13 +788,43 @@ def analyse(
     scores = {key: np.sort([run.score for run in group]) for key, group in members.items()}
     tasks = sorted({env_id for env_id, _ in scores})
     algorithms = sorted({algorithm for _, algorithm in scores})
+    # Normalising is affine: it keeps each stratum's order (or reverses it, if expert < random,
+    # which the symmetric IQM and median do not mind), so the raw scores' counts serve.
+    normalised = {
+        key: normalise(x, references[key[0]]) for key, x in scores.items() if key[0] in references
+    }
+    aggregated = {
+        algorithm: [env_id for env_id, alg in normalised if alg == algorithm]
+        for algorithm in algorithms
+        if any(alg == algorithm for _, alg in normalised)
+    }
+    pairs = [
+        (first, second, [env for env, alg in scores if alg == first and (env, second) in scores])
+        for i, first in enumerate(algorithms)
+        for second in algorithms[i + 1 :]
+    ]
+    pairs = [pair for pair in pairs if pair[2]]
+
+    # Every interval in one joint bootstrap: groups, then aggregates, then pairs.
+    estimates = []
+    for key, x in scores.items():
+        gamma = references[key[0]][1] if key[0] in references else None
+        estimates.append(([key], lambda c, x=x, g=gamma: summary_metrics([x], c, g)))
+    for algorithm, covered in aggregated.items():
+        task_scores = [normalised[env_id, algorithm] for env_id in covered]
+        strata = [(env_id, algorithm) for env_id in covered]
+        estimates.append((strata, lambda c, ts=task_scores: summary_metrics(ts, c, 100.0)))
+    for first, second, shared in pairs:
+        xs, ys = [scores[env, first] for env in shared], [scores[env, second] for env in shared]
+        strata = [(env, first) for env in shared] + [(env, second) for env in shared]
+        estimates.append((strata, lambda c, xs=xs, ys=ys: improvement_probability(xs, ys, c)))
+    sizes = {key: len(x) for key, x in scores.items()}
+    rngs = {key: rng_for(seed, *key) for key in scores}
+    results = iter(bootstrap_all(estimates, sizes, reps, rngs))
 
     groups = []
     for (env_id, algorithm), x in scores.items():
-        reference = references.get(env_id)
-        metrics, degenerate = metric_intervals(
-            [x], None if reference is None else reference[1], reps, rng_for(seed, env_id, algorithm)
-        )
+        metrics, degenerate = metric_entries(next(results))
         rates = [r.success_rate for r in members[env_id, algorithm] if r.success_rate is not None]
         groups.append(
             {
@@ -758,6 +837,20 @@ def analyse(
                 "success_rate": float(np.mean(rates)) if rates else None,
             }
         )
+    aggregate = []
+    for algorithm, covered in aggregated.items():
+        metrics, degenerate = metric_entries(next(results))
+        aggregate.append(
+            {
+                "algorithm": algorithm,
+                "n_runs": sum(len(scores[env_id, algorithm]) for env_id in covered),
+                "tasks": covered,
+                "metrics": metrics,
+                "degenerate_interval": degenerate,
+                "scale": "normalized",
+            }
+        )
+    improvement = [improvement_entry(pair, next(results)) for pair in pairs]
 
     few = [
         f"{env_id} / {algorithm}" for (env_id, algorithm), x in scores.items() if len(x) <= FEW_RUNS
@@ -774,31 +867,6 @@ def analyse(
                 f"{env_id} has no normalisation reference (add --random-score {env_id}=... "
                 f"--expert-score {env_id}=...): raw scores only, left out of the aggregate"
             )
-    normalised = {
-        key: np.sort(normalise(x, references[key[0]]))
-        for key, x in scores.items()
-        if key[0] in references
-    }
-    aggregate, profile_inputs = [], {}
-    for algorithm in algorithms:
-        covered = [env_id for env_id, alg in normalised if alg == algorithm]
-        if not covered:
-            continue
-        task_scores = [normalised[env_id, algorithm] for env_id in covered]
-        profile_inputs[algorithm] = task_scores
-        metrics, degenerate = metric_intervals(
-            task_scores, 100.0, reps, rng_for(seed, "aggregate", algorithm)
-        )
-        aggregate.append(
-            {
-                "algorithm": algorithm,
-                "n_runs": sum(len(x) for x in task_scores),
-                "tasks": covered,
-                "metrics": metrics,
-                "degenerate_interval": degenerate,
-                "scale": "normalized",
-            }
-        )
     if len({tuple(entry["tasks"]) for entry in aggregate}) > 1:
         notes.append(
             "the aggregate covers different tasks per algorithm: "
@@ -806,43 +874,31 @@ def analyse(
         )
     groups.sort(key=lambda entry: (entry["env_id"], -entry["metrics"]["iqm"]["point"]))
     aggregate.sort(key=lambda entry: -entry["metrics"]["iqm"]["point"])
-
+    profile_inputs = {
+        algorithm: [normalised[env_id, algorithm] for env_id in covered]
+        for algorithm, covered in aggregated.items()
+    }
     stats = {
         "groups": groups,
         "aggregate": aggregate,
-        "probability_of_improvement": improvement_pairs(scores, algorithms, reps, seed),
+        "probability_of_improvement": sorted(improvement, key=lambda pair: -pair["point"]),
         "performance_profile": performance_profile(profile_inputs, seed, tau),
     }
     return stats, notes
 
 
-def improvement_pairs(scores: dict, algorithms: list[str], reps: int, seed: int) -> list[dict]:
-    """P(X > Y) for each pair of algorithms over the tasks both ran, X the likelier winner.
+def improvement_entry(pair: tuple[str, str, list[str]], result: tuple) -> dict:
+    """P(X > Y) over the tasks both ran, turned so that X is the likelier winner.
 
     Raw scores serve: the statistic only compares runs within a task, so it needs no
     normalisation and covers tasks without a reference too.
     """
-    pairs = []
-    for i, first in enumerate(algorithms):
-        for second in algorithms[i + 1 :]:
-            shared = [env for env, alg in scores if alg == first and (env, second) in scores]
-            if not shared:
-                continue
-            x_tasks = [scores[env, first] for env in shared]
-            y_tasks = [scores[env, second] for env in shared]
-            point, low, high = bootstrap(
-                lambda counts, xs=x_tasks, ys=y_tasks: improvement_probability(xs, ys, counts),
-                [len(x) for x in x_tasks + y_tasks],
-                reps,
-                rng_for(seed, "improvement", first, second),
-            )
-            x, y = first, second
-            if point < 0.5:  # report the pair the way round it is read: X beats Y
-                x, y = second, first
-                point = 1 - point
-                low, high = (None, None) if low is None else (1 - high, 1 - low)
-            pairs.append({"x": x, "y": y, "tasks": shared, **estimate(point, low, high)})
-    return sorted(pairs, key=lambda pair: -pair["point"])
+    (x, y, shared), (point, low, high) = pair, result
+    if point < 0.5:  # report the pair the way round it is read: X beats Y
+        x, y = y, x
+        point = 1 - point
+        low, high = (None, None) if low is None else (1 - high, 1 - low)
+    return {"x": x, "y": y, "tasks": shared, **estimate(point, low, high)}
 
 
 def performance_profile(
@@ -901,9 +957,14 @@ def moving_average(y: np.ndarray, window: int) -> np.ndarray:
 
 
 def learning_curves(
-    curves: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator, smooth: bool = True
+    curves: list[tuple[np.ndarray, np.ndarray]],
+    rng: np.random.Generator,
+    smooth: bool = True,
+    fraction: bool = True,
 ):
-    """Curves of one algorithm on one task, against steps and against fraction of the run.
+    """Curves of one algorithm on one task, against steps and (if fraction) against the
+    fraction of the run: a second panel that differs from the first only if runs differ in
+    length.
 
     Several seeds: each is binned onto a common grid (100 points of steps up to the shortest
     run, or of the run's fraction) and the IQM across seeds is drawn with a bootstrap band.
@@ -915,17 +976,19 @@ def learning_curves(
         steps / steps[-1] if steps[-1] > 0 else np.zeros(len(steps)) for steps, _ in curves
     ]
     if len(curves) == 1:
-        (steps, returns), fraction = curves[0], fractions[0]
+        (steps, returns), fraction_of_run = curves[0], fractions[0]
         shown = moving_average(returns, SMOOTH_EPISODES) if smooth else returns
-        return (steps, shown, None, None), (fraction, shown, None, None)
+        panels = ((steps, shown, None, None), (fraction_of_run, shown, None, None))
+        return panels[: 1 + fraction]
     panels = []
-    for xs, edges in (
+    grids = [
         (
             [steps for steps, _ in curves],
             np.linspace(0, min(s[-1] for s, _ in curves), CURVE_POINTS + 1),
         ),
         (fractions, np.linspace(0.0, 1.0, CURVE_POINTS + 1)),
-    ):
+    ]
+    for xs, edges in grids[: 1 + fraction]:
         grid = np.stack([binned_curve(x, y, edges) for x, (_, y) in zip(xs, curves, strict=True)])
         point, low, high = bootstrap(
             lambda counts, g=grid: curve_iqm(g, counts), [len(grid)], CURVE_REPS, rng
@@ -1027,13 +1090,34 @@ def write_scores_csv(runs: Sequence[ScoredRun], path: Path) -> None:
 # display, no global state shared between figures.
 
 
-def new_figure(panels: int, width: float, height: float):
-    figure = Figure(figsize=(width, height), layout="constrained")
-    return figure, figure.subplots(1, panels, squeeze=False)[0]
+def new_figure(
+    panels: int, width: float, height: float, left: float = 0.8, right: float = 0.25
+) -> tuple[Figure, list]:
+    """A row of panels with fixed margins in inches (left: tick labels and a y label; room for
+    two title lines on top): a layout engine would measure every text twice per figure."""
+    figure = Figure(figsize=(width, height))
+    figure.subplots_adjust(
+        left=left / width,
+        right=1 - right / width,
+        top=1 - 0.7 / height,
+        bottom=0.55 / height,
+        wspace=0.08 if panels > 2 else 0.2,
+    )
+    axes = figure.subplots(1, panels, squeeze=False)[0]
+    for ax in axes:  # every tick is a few artists to lay out and draw: a handful per axis
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+        ax.yaxis.set_major_locator(MaxNLocator(5))
+    return figure, axes
+
+
+def label_room(labels: Sequence[str]) -> float:
+    """Inches that y tick labels need at the default 10 pt font."""
+    return 0.3 + 0.075 * max(len(label) for label in labels)
 
 
 def save(figure: Figure, path: Path) -> Path:
-    figure.savefig(path, dpi=110)
+    # zlib level 1: a third of the default's encoding time, for files about 20% larger.
+    figure.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
     return path
 
 
@@ -1043,22 +1127,32 @@ def algorithm_colors(algorithms: Sequence[str]) -> dict[str, tuple]:
 
 
 def draw_interval_rows(ax, labels, estimates, colors) -> None:
-    """One row per estimate: a bar over the interval and a tick at the point; no bar if none."""
-    for row, (entry, color) in enumerate(zip(estimates, colors, strict=True)):
-        if entry["point"] is None:
-            continue
-        if entry["ci_low"] is not None:
-            ax.barh(
-                row,
-                entry["ci_high"] - entry["ci_low"],
-                left=entry["ci_low"],
-                height=0.6,
-                color=color,
-                alpha=0.55,
-            )
-        ax.plot([entry["point"]] * 2, [row - 0.35, row + 0.35], color="black", lw=2)
-        if entry["ci_low"] is None:  # a lone tick is easy to miss: mark it
-            ax.plot(entry["point"], row, "o", color=color, markeredgecolor="black", ms=8)
+    """One row per estimate: a bar over the interval and a tick at the point; a dot marks a
+    point without an interval. One artist per kind, not per row: drawing cost is per artist."""
+    rows = [row for row, entry in enumerate(estimates) if entry["point"] is not None]
+    banded = [row for row in rows if estimates[row]["ci_low"] is not None]
+    lone = [row for row in rows if estimates[row]["ci_low"] is None]
+    if banded:
+        ax.barh(
+            banded,
+            [estimates[r]["ci_high"] - estimates[r]["ci_low"] for r in banded],
+            left=[estimates[r]["ci_low"] for r in banded],
+            height=0.6,
+            color=[colors[r] for r in banded],
+            alpha=0.55,
+        )
+    if rows:
+        points = [estimates[r]["point"] for r in rows]
+        ax.vlines(points, np.array(rows) - 0.35, np.array(rows) + 0.35, color="black", lw=2)
+    if lone:  # a lone tick is easy to miss: mark it
+        ax.scatter(
+            [estimates[r]["point"] for r in lone],
+            lone,
+            s=64,
+            c=[colors[r] for r in lone],
+            edgecolors="black",
+            zorder=3,
+        )
     if all(entry["point"] is None for entry in estimates):
         ax.text(0.5, 0.5, "no reference", transform=ax.transAxes, ha="center", color="gray")
         ax.set_xticks([])
@@ -1071,8 +1165,8 @@ def draw_interval_rows(ax, labels, estimates, colors) -> None:
 
 def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) -> Path:
     """IQM, mean, median and optimality gap of each algorithm with its 95% interval."""
-    figure, axes = new_figure(len(METRICS), 13, 1.4 + 0.45 * len(entries))
     labels = [e["algorithm"] + (" (1 run)" if e["degenerate_interval"] else "") for e in entries]
+    figure, axes = new_figure(len(METRICS), 13, 1.5 + 0.45 * len(entries), left=label_room(labels))
     for ax, metric in zip(axes, METRICS, strict=True):
         draw_interval_rows(
             ax,
@@ -1084,7 +1178,7 @@ def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) ->
             METRIC_LABELS[metric] + (" (lower is better)" if metric == "optimality_gap" else "")
         )
         if ax is not axes[0]:
-            ax.tick_params(labelleft=False)
+            ax.set_yticks([])  # the first panel names the rows; ticks cost drawing time
     figure.suptitle(title)
     return save(figure, path)
 
@@ -1092,15 +1186,14 @@ def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) ->
 def plot_improvement(pairs: list[dict], path: Path, colors: dict) -> Path:
     """P(X > Y) of each pair with its 95% interval, its value written beside it; 0.5 is a
     coin toss. With one run per algorithm there is no interval, only the point."""
-    figure, (ax,) = new_figure(1, 9, 1.4 + 0.45 * len(pairs))
-    draw_interval_rows(
-        ax, [f"{p['x']} > {p['y']}" for p in pairs], pairs, [colors[p["x"]] for p in pairs]
-    )
+    labels = [f"{p['x']} > {p['y']}" for p in pairs]
+    figure, (ax,) = new_figure(1, 9, 1.5 + 0.45 * len(pairs), label_room(labels), right=1.9)
+    draw_interval_rows(ax, labels, pairs, [colors[p["x"]] for p in pairs])
     for row, pair in enumerate(pairs):
         text = with_interval(pair) if pair["ci_low"] is not None else f"{fmt(pair['point'])}, 1 run"
         ax.annotate(text, (1.01, row), xycoords=("axes fraction", "data"), va="center", fontsize=8)
     ax.axvline(0.5, color="gray", ls="--", lw=1)
-    ax.set_xlim(0, 1)
+    ax.set_xlim(-0.02, 1.02)  # room for a point at 0 or 1
     ax.set_xlabel("probability of improvement P(X > Y), 95% CI")
     return save(figure, path)
 
@@ -1132,8 +1225,9 @@ def plot_profile(profile: dict, path: Path, colors: dict) -> Path:
 def plot_learning_curves(
     env_id: str, tag: str, panels_by_algorithm: dict, path: Path, colors: dict
 ) -> Path:
-    """Per algorithm: the tag against environment steps and against the fraction of the run."""
-    figure, axes = new_figure(2, 12, 4.2)
+    """Per algorithm: the tag against environment steps (and against the fraction of the run)."""
+    n_panels = len(next(iter(panels_by_algorithm.values()))[0])
+    figure, axes = new_figure(n_panels, 6.5 * n_panels - 1, 4.2)
     for algorithm, (panels, n_runs) in panels_by_algorithm.items():
         if n_runs > 1:
             shown = f"IQM of {n_runs} seeds"
@@ -1141,11 +1235,12 @@ def plot_learning_curves(
             shown = f"1 seed, {SMOOTH_EPISODES}-episode mean" if tag == TRAIN_TAG else "1 seed"
         for ax, panel in zip(axes, panels, strict=True):
             draw_band(ax, *panel, colors[algorithm], f"{algorithm} ({shown})")
-    for ax, xlabel in zip(axes, ["environment steps", "fraction of the run"], strict=True):
+    xlabels = ["environment steps", "fraction of the run"][:n_panels]
+    for ax, xlabel in zip(axes, xlabels, strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(tag)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="lower right")
     banded = any(panels[0][2] is not None for panels, _ in panels_by_algorithm.values())
     bands = " (bands: 95% bootstrap CI of the IQM)" if banded else ""
     figure.suptitle(f"{env_id}: learning curves{bands}")
@@ -1173,12 +1268,13 @@ def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int
             plot_intervals(entries, f"{env_id}: raw score, 95% bootstrap CIs", path, colors)
         )
         with_curves = [run for run in runs if run.env_id == env_id and run.curve is not None]
+        fraction = len({run.curve[0][-1] for run in with_curves}) > 1  # runs differ in length
         panels = {}
         for algorithm in sorted({run.algorithm for run in with_curves}):
             curves = [run.curve for run in with_curves if run.algorithm == algorithm]
             rng = rng_for(seed, "curve", env_id, algorithm)
             smooth = with_curves[0].curve_tag == TRAIN_TAG
-            panels[algorithm] = (learning_curves(curves, rng, smooth), len(curves))
+            panels[algorithm] = (learning_curves(curves, rng, smooth, fraction), len(curves))
         if panels:
             path = out_dir / f"learning_curves_{file_safe(env_id)}.png"
             tag = with_curves[0].curve_tag

@@ -21,11 +21,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from eval_stats import (  # noqa: E402
     ScoredRun,
     analyse,
+    bootstrap,
     collect_runs,
     find_runs,
-    metric_intervals,
     parse_references,
     rng_for,
+    summary_metrics,
 )
 
 ALGORITHMS, RUNS, TASKS, REPS = 5, 10, 5, 50_000
@@ -51,7 +52,12 @@ def bench_bootstrap() -> None:
 
     def aggregate_only():
         for a, task_scores in scores.items():
-            metric_intervals(task_scores, 100.0, REPS, rng_for(1, "aggregate", str(a)))
+            bootstrap(
+                lambda counts, ts=task_scores: summary_metrics(ts, counts, 100.0),
+                [RUNS] * TASKS,
+                REPS,
+                rng_for(1, "aggregate", str(a)),
+            )
 
     seconds = best_of(3, aggregate_only)
     print(

@@ -775,3 +775,11 @@ def test_stable_baselines3_runs_score_their_final_evaluation(tmp_path):
     scores = {int(r["seed"]): float(r["score"]) for r in rows}
     assert scores == pytest.approx(logged, rel=1e-6)  # TensorBoard keeps float32
     assert "### aggregate" in result.stdout  # CartPole's references apply to SB3's tag too
+
+
+def test_percentile_interval_is_numpys():
+    draws = np.random.default_rng(15).normal(size=(4001, 3))
+    for data in (draws, draws[:, 0], draws[:7]):
+        np.testing.assert_allclose(
+            es.percentile_interval(data), np.percentile(data, [2.5, 97.5], axis=0), rtol=1e-12
+        )
