@@ -7,19 +7,24 @@ return still wanted. This script loads the Hugging Face checkpoint
 (or local stand-ins), replays recorded trajectories open loop (predicted against recorded
 actions), and with `--closed-loop` rolls the model out in Gymnasium's Hopper-v5, conditioned on
 one or several target returns, reporting the D4RL normalised score with IQM and a bootstrap
-interval.
+interval. `--capture-video` records the first closed-loop episodes; `--track` logs to W&B.
 """
 
+import io
 import math
 import os
 import pickle
 import random
+import subprocess
+import sys
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Annotated
 
 import gymnasium as gym
 import huggingface_hub
+import imageio.v3 as iio
 import numpy as np
 import scipy.stats
 import torch
@@ -29,6 +34,8 @@ import tyro
 from huggingface_hub import constants as hub_constants
 from huggingface_hub.utils import HFValidationError, validate_repo_id
 from matplotlib.figure import Figure
+from PIL import Image
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from transformers import DecisionTransformerModel
 
@@ -43,6 +50,16 @@ class Args:
     """sets `torch.backends.cudnn.deterministic`"""
     cuda: bool = True
     """if toggled, use CUDA when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """with --closed-loop, capture videos of the first target's first episodes (`videos` folder)"""
+    video_episodes: int = 3
+    """how many closed-loop episodes to record with --capture-video (at most --episodes)"""
     env_id: str = "Hopper-v5"
     """Gymnasium Hopper version for the closed loop (the D4RL hopper normalisation applies)"""
     model: str = "edbeeching/decision-transformer-gym-hopper-medium"
@@ -84,6 +101,8 @@ D4RL_HOPPER_EXPERT = 3234.3
 # Windows per forward pass: enough to fill the matrix kernels, small enough for any memory.
 WINDOW_BATCH = 256
 BOOTSTRAP_SAMPLES = 5000
+# Frame rate of the TensorBoard copy of each video (every n-th frame, at half the resolution).
+TENSORBOARD_VIDEO_FPS = 25
 # The joint whose predicted and recorded torque are plotted (Hopper: 0 thigh, 1 leg, 2 foot).
 PLOT_JOINT = 0
 
@@ -115,11 +134,47 @@ def check_args(args):
             (args.episodes < 1, "--episodes must be at least 1"),
             (not args.target_return, "--target-return needs at least one value"),
             (args.max_episode_steps < 1, "--max-episode-steps must be at least 1"),
+            (args.video_episodes < 1, "--video-episodes must be at least 1"),
+            (args.capture_video and not args.closed_loop,
+             "--capture-video records closed-loop episodes: add --closed-loop"),
         ]
         if bad
     ]  # fmt: skip
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
+
+
+def check_can_record():
+    """Before anything is written: one line where no video could be recorded. MuJoCo renders
+    off-screen through MUJOCO_GL: the user's choice if set, else EGL, else OSMesa, whichever can
+    create a context. Each is tried in a subprocess: PyOpenGL binds one platform per process."""
+    try:
+        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
+    except ImportError:
+        raise SystemExit("error: --capture-video needs moviepy: pip install moviepy") from None
+    chosen = os.environ.get("MUJOCO_GL")
+    failures = []
+    for backend in [chosen] if chosen else ["egl", "osmesa"]:
+        code = f"from mujoco.{backend} import GLContext; GLContext(8, 8).free()"
+        probe = subprocess.run(
+            [sys.executable, "-c", code],
+            env=dict(os.environ, MUJOCO_GL=backend),
+            capture_output=True,
+            text=True,
+        )
+        if probe.returncode == 0:
+            os.environ["MUJOCO_GL"] = backend  # read when the first frame is rendered
+            return
+        failures.append(f"{backend}: {(probe.stderr.strip().splitlines() or ['failed'])[-1]}")
+    advice = (
+        "unset it to try EGL, then OSMesa"
+        if chosen
+        else "install EGL (apt-get install libegl1) or OSMesa (apt-get install libosmesa6)"
+    )
+    raise SystemExit(
+        f"error: --capture-video: MuJoCo cannot render off-screen here ({'; '.join(failures)}); "
+        f"{advice}"
+    )
 
 
 def is_local_path(name, kind):
@@ -439,14 +494,71 @@ def bootstrap_ci(x, statistic, rng, confidence=0.95):
     return float(low), float(high)
 
 
-def make_envs(env_id, episodes, max_episode_steps, **env_kwargs):
-    """A vector env with one sub-env per closed-loop episode, stepped in this process."""
-    return gym.make_vec(
-        env_id,
-        num_envs=episodes,
-        vectorization_mode="sync",
-        max_episode_steps=max_episode_steps,
-        **env_kwargs,
+def make_envs(env_id, episodes, max_episode_steps, video_dir=None, video_episodes=0, **env_kwargs):
+    """A vector env with one sub-env per closed-loop episode, stepped in this process.
+
+    With video_dir, sub-env i < video_episodes records its first episode (the i-th logged one)
+    with Gymnasium's RecordVideo as `closed-loop-{i}-episode-0.mp4`; rendering reads the
+    simulation and changes none of it.
+    """
+
+    def make(i):
+        def thunk():
+            record = video_dir is not None and i < video_episodes
+            env = gym.make(
+                env_id,
+                max_episode_steps=max_episode_steps,
+                render_mode="rgb_array" if record else None,
+                **env_kwargs,
+            )
+            if record:
+                env = gym.wrappers.RecordVideo(
+                    env,
+                    video_dir,
+                    episode_trigger=lambda episode: episode == 0,
+                    name_prefix=f"closed-loop-{i}",
+                    disable_logger=True,
+                )
+            return env
+
+        return thunk
+
+    with warnings.catch_warnings():
+        # Every recorder after the first finds the videos folder made and warns about it.
+        warnings.filterwarnings("ignore", message=".*Overwriting existing videos")
+        return gym.vector.SyncVectorEnv([make(i) for i in range(episodes)])
+
+
+def finish_videos(envs):
+    """Write the videos still being recorded and return their paths, in episode order.
+
+    RecordVideo writes a video at its env's next reset; an episode that ended on the rollout's
+    last step gets none, so its recording is stopped here.
+    """
+    paths = []
+    for env in envs.envs:
+        if isinstance(env, gym.wrappers.RecordVideo):
+            if env.recording:
+                env.stop_recording()
+            paths.append(os.path.join(env.video_folder, f"{env.name_prefix}-episode-0.mp4"))
+    return paths
+
+
+def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
+    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
+
+    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
+    """
+    # a fast palette per frame: PIL's default adaptive one takes twice as long
+    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
+    gif = io.BytesIO()
+    images[0].save(
+        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+    )
+    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
+                          encoded_image_string=gif.getvalue())  # fmt: skip
+    writer._get_file_writer().add_summary(
+        Summary(value=[Summary.Value(tag=tag, image=image)]), step
     )
 
 
@@ -534,6 +646,13 @@ def fmt(x):
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    if args.capture_video:
+        check_can_record()  # sets MUJOCO_GL before MuJoCo is first imported
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise SystemExit("error: --track needs wandb: pip install wandb") from None
 
     # The checkpoint's GPT-2 config carries bos/eos token ids outside its 1-word vocabulary,
     # which transformers warns about; its weight-loading bar would clutter stderr too.
@@ -575,6 +694,16 @@ if __name__ == "__main__":
             unix_time += 1
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
+            config=vars(args),
+            name=os.path.basename(run_dir),
+            dir=run_dir,
+            save_code=True,
+        )
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -655,7 +784,10 @@ if __name__ == "__main__":
 
     marks = {"best": returns[best], "low": returns[low]}
     if args.closed_loop:
-        envs = make_envs(args.env_id, args.episodes, args.max_episode_steps)
+        video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
+        envs = make_envs(
+            args.env_id, args.episodes, args.max_episode_steps, video_dir, args.video_episodes
+        )
         obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
         if obs_shape != (cfg.state_dim,) or act_shape != (cfg.act_dim,):
             raise SystemExit(
@@ -707,9 +839,26 @@ if __name__ == "__main__":
                     eval_normalized_score=scores.mean(),
                     closed_loop_seconds=seconds,
                 )
+                if args.capture_video:
+                    videos = finish_videos(envs)
+                    # TensorBoard gets a light copy, the MP4 files keep everything: GIF players
+                    # slow frames shorter than 20 ms (Hopper renders at 125 fps) to 100 ms, and
+                    # a 1,000-step episode at 480 x 480 would add about 50 MB to the event file.
+                    fps = envs.metadata.get("render_fps", 30)
+                    stride = math.ceil(fps / TENSORBOARD_VIDEO_FPS)
+                    for episode, path in enumerate(videos):
+                        frames = iio.imread(path)[::stride, ::2, ::2]
+                        add_video(writer, "eval/video", frames, episode, fps / stride)
+                    if args.track:
+                        wandb.log(
+                            {"eval/video": [wandb.Video(path, format="mp4") for path in videos]}
+                        )
+                    print(f"{len(videos)} videos of target {target:.0f} in {video_dir}")
         envs.close()
 
     fig = plot_returns(returns, marks, os.path.join(run_dir, "dataset_returns.png"))
     writer.add_figure("dataset/returns", fig, 0)
     writer.close()
+    if args.track:
+        wandb.finish()
     print("summary " + " ".join(f"{k}={v:.4f}" for k, v in summary.items()) + f" run_dir={run_dir}")

@@ -1,9 +1,13 @@
 import dataclasses
 import os
 import pickle
+import re
 import shutil
+import sys
+from pathlib import Path
 
 import gymnasium as gym
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
@@ -18,6 +22,7 @@ from decision_transformer_eval import (
     action_metrics,
     bootstrap_ci,
     check_args,
+    check_can_record,
     check_dataset,
     dataset_summary,
     iqm,
@@ -302,6 +307,8 @@ BAD_ARGS = [
     (["--episodes", "0", "--horizon", "0"], "--horizon must be at least 1; --episodes"),
     (["--max-episode-steps", "0"], "--max-episode-steps must be at least 1"),
     (["--env-id", "CartPole-v1"], "--env-id must be a Hopper version, got CartPole-v1"),
+    (["--closed-loop", "--capture-video", "--video-episodes", "0"], "--video-episodes must be"),
+    (["--capture-video"], "--capture-video records closed-loop episodes: add --closed-loop"),
 ]
 
 
@@ -347,7 +354,6 @@ def test_help_prints_each_default_once_and_cuda_as_cleanrl(capsys):
     with pytest.raises(SystemExit):
         tyro.cli(Args, args=["--help"])
     text = capsys.readouterr().out
-    assert "(default: None)" not in text
     assert text.count("(default:") == len(dataclasses.fields(Args))
     assert "(default: the Hub's own)" in text
     # CleanRL's convention: on by default, used only where CUDA is present.
@@ -448,3 +454,74 @@ def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
     events.Reload()
     assert {"open_loop/best_trajectory", "dataset/returns"} <= set(events.Tags()["images"])
     assert {"dataset/text_summary", "hyperparameters/text_summary"} <= set(events.Tags()["tensors"])
+
+
+def wandb_history(records: bytes, key: str) -> list[float]:
+    """Values of `key` in an offline W&B run's records: history items hold the key (protobuf
+    field 2) and the value as JSON (field 16)."""
+    pattern = b"\x12" + bytes([len(key)]) + re.escape(key.encode()) + rb"\x82\x01(.)"
+    return [
+        float(records[m.end() : m.end() + m.group(1)[0]])
+        for m in re.finditer(pattern, records, re.DOTALL)
+    ]
+
+
+def test_capture_video_and_track_change_no_logged_number(local, tmp_path, monkeypatch):
+    flags = [
+        *("--model", local["model"], "--dataset", local["dataset"], "--seed", "3"),
+        *("--closed-loop", "--episodes", "3", "--max-episode-steps", "12"),
+        *("--target-return", "3600", "1800"),
+    ]
+    plain = run_script(SCRIPT, *flags, "--runs-dir", str(tmp_path / "plain"))
+    monkeypatch.setenv("WANDB_MODE", "offline")  # no network here: written for a later sync
+    recorded = run_script(
+        SCRIPT, *flags, "--capture-video", "--video-episodes", "2", "--track",
+        "--runs-dir", str(tmp_path / "recorded"),
+    )  # fmt: skip
+    run_dir = recorded.summary["run_dir"]
+    # The first two logged episodes of the first target, each reset frame then every step.
+    lengths = [int(v) for _, v in read_scalars(run_dir)["eval/episodic_length"]]
+    videos = sorted(os.listdir(os.path.join(run_dir, "videos")))
+    assert videos == ["closed-loop-0-episode-0.mp4", "closed-loop-1-episode-0.mp4"]
+    for video, length in zip(videos, lengths[:2], strict=True):
+        frames = iio.imread(os.path.join(run_dir, "videos", video))
+        assert frames.shape == (length + 1, 480, 480, 3) and frames.std() > 0
+    events = EventAccumulator(run_dir, size_guidance={"images": 0})
+    events.Reload()
+    gifs = events.Images("eval/video")
+    assert [gif.step for gif in gifs] == [0, 1] and gifs[0].encoded_image_string[:3] == b"GIF"
+    assert (gifs[0].width, gifs[0].height) == (240, 240)
+    # Every number the same as without recording and tracking, but the clock's.
+    timed = {"open_loop/seconds", "charts/SPS", "open_loop_seconds", "closed_loop_seconds"}
+    scalars = [read_scalars(r.summary["run_dir"]) for r in (plain, recorded)]
+    assert scalars[0].keys() == scalars[1].keys()
+    for tag in scalars[0].keys() - timed:
+        assert scalars[0][tag] == scalars[1][tag], tag
+    for key in plain.summary.keys() - timed - {"run_dir"}:
+        assert plain.summary[key] == recorded.summary[key], key
+
+    (offline,) = Path(run_dir, "wandb").glob("offline-run-*")
+    assert os.path.basename(run_dir) in (offline / "logs" / "debug.log").read_text()
+    (records,) = offline.glob("*.wandb")
+    synced = wandb_history(records.read_bytes(), "eval/episodic_return")
+    logged = [v for _, v in scalars[1]["eval/episodic_return"]]
+    assert set(np.float32(synced).tolist()) == set(np.float32(logged).tolist())
+    assert len(os.listdir(offline / "files" / "media" / "videos" / "eval")) == 2  # the MP4s
+
+
+def test_capture_video_and_track_missing_pieces_are_one_line(tmp_path, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    with pytest.raises(SystemExit, match="^error: --capture-video: MuJoCo cannot render") as info:
+        check_can_record()
+    assert "no-such-backend" in str(info.value) and "unset it" in str(info.value)
+    monkeypatch.setitem(sys.modules, "moviepy", None)  # as if not installed
+    with pytest.raises(SystemExit, match="^error: --capture-video needs moviepy"):
+        check_can_record()
+    fake = tmp_path / "no_wandb"
+    fake.mkdir()
+    (fake / "wandb.py").write_text("raise ImportError('No module named wandb')\n")
+    monkeypatch.setenv("PYTHONPATH", str(fake))
+    runs = tmp_path / "runs"
+    result = run_script(SCRIPT, "--track", "--runs-dir", str(runs), check=False)
+    assert_user_error(result, "--track needs wandb", "pip install wandb")
+    assert not runs.exists()
