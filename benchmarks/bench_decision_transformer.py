@@ -16,6 +16,7 @@ most); with `--threads 1` the CPU seconds stay close to what the run takes on an
 """
 
 import os
+import platform
 import statistics
 import sys
 import time
@@ -60,6 +61,16 @@ def synthetic_dataset(rng, trajectories=60):
             }
         )
     return data
+
+
+def machine():
+    """The date and the machine, printed with every measurement: figures are per machine."""
+    cpu = platform.processor()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    return f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {cpu}, {os.cpu_count()} cores"
 
 
 class Clock:
@@ -153,6 +164,7 @@ if __name__ == "__main__":
         action_tanh=True,
     )
     model = DecisionTransformerModel(config).eval()
+    print(f"machine: {machine()}")
     print(
         f"model: random DecisionTransformerModel, hidden 128, 3 layers, 1 head, "
         f"{sum(p.numel() for p in model.parameters()):,} parameters; torch "
