@@ -17,6 +17,7 @@ Discrete observations are one-hot encoded, Box observations used as float vector
 must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
 """
 
+import io
 import math
 import os
 import random
@@ -30,6 +31,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from PIL import Image
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -45,6 +48,16 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, use CUDA when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
+    video_episodes: int = 3
+    """how many greedy episodes to record with --capture-video"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (Discrete actions; Discrete or Box observations)"""
     total_episodes: int = 2000
@@ -129,6 +142,7 @@ def check_args(args: Args) -> None:
             (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
             (args.eval_interval < 0, "--eval-interval must be >= 0"),
             (args.interval_eval_episodes < 1, "--interval-eval-episodes must be at least 1"),
+            (args.video_episodes < 1, "--video-episodes must be at least 1"),
             (args.load_model is not None and not os.path.isfile(str(args.load_model)),
              f"--load-model: no such file {args.load_model}"),
         ]
@@ -378,6 +392,58 @@ def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None 
     return float(env.unwrapped.initial_state_distrib @ values)
 
 
+def check_can_record(env: gym.Env) -> None:
+    """Before any training: stop with one line where no video could be recorded."""
+    try:
+        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
+
+        env.reset()
+        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
+    except (ImportError, gym.error.DependencyNotInstalled) as error:
+        raise SystemExit(f"error: --capture-video: {error}") from None
+
+
+def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
+    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
+
+    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
+    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
+    changes no logged number.
+    """
+    env = gym.wrappers.RecordVideo(
+        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
+    )
+    videos = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        frames, done = [env.render()], False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(act(obs))
+            frames.append(env.render())
+            done = terminated or truncated
+        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
+    env.close()
+    return videos
+
+
+def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
+    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
+
+    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
+    """
+    # a fast palette per frame: PIL's default adaptive one takes twice as long
+    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
+    gif = io.BytesIO()
+    images[0].save(
+        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+    )
+    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
+                          encoded_image_string=gif.getvalue())  # fmt: skip
+    writer._get_file_writer().add_summary(
+        Summary(value=[Summary.Value(tag=tag, image=image)]), step
+    )
+
+
 def policy_table(agent: Agent, num_states: int, device: torch.device, greedy=False) -> np.ndarray:
     """pi(a | s) for every state of a Discrete observation space; greedy: one-hot rows."""
     with torch.inference_mode():
@@ -388,6 +454,11 @@ def policy_table(agent: Agent, num_states: int, device: torch.device, greedy=Fal
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise SystemExit("error: --track needs wandb: pip install wandb") from None
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -403,6 +474,9 @@ if __name__ == "__main__":
         load_agent(agent, args.load_model, device)
     # The vector env hides its sub-envs' transition model; one single env of the id exposes it.
     model_env = envs.make(args.env_id)
+    if args.capture_video:
+        video_env = envs.make(args.env_id, render_mode="rgb_array")
+        check_can_record(video_env)
     has_model = hasattr(model_env.unwrapped, "P") and isinstance(obs_space, gym.spaces.Discrete)
     if has_model:
         # CliffWalking has no time limit: 1000 steps stand in for its endless horizon
@@ -426,6 +500,16 @@ if __name__ == "__main__":
             unix_time += 1
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
+            config=vars(args),
+            name=os.path.basename(run_dir),
+            dir=run_dir,
+            save_code=True,
+        )
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
@@ -564,6 +648,18 @@ if __name__ == "__main__":
         f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
         f"(std {np.std(returns):.3f}), mean length {np.mean(evaluation['episode_lengths']):.1f}"
     )
+    if args.capture_video:
+        video_policy = rollout_policy(agent, obs_space, device, greedy=True)
+        videos = record_videos(
+            video_env, lambda obs: int(video_policy(np.array([obs]), None)[0]),
+            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
+        )  # fmt: skip
+        fps = video_env.metadata.get("render_fps", 30)
+        for episode, (_, frames) in enumerate(videos):
+            add_video(writer, "eval/video", frames, episode, fps)
+        if args.track:
+            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
+        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
     if args.save_model:
         torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
         print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
@@ -572,6 +668,8 @@ if __name__ == "__main__":
     eval_env.close()
     model_env.close()
     writer.close()
+    if args.track:
+        wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
     print(
         "summary "
