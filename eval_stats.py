@@ -58,7 +58,6 @@ from google.protobuf.message import DecodeError
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from tensorboard.compat.proto import event_pb2
-from tensorboard.util import tensor_util
 
 
 @dataclass
@@ -141,6 +140,7 @@ PROFILE_POINTS = 101
 FEW_RUNS = 3
 CSV_COLUMNS = ("env_id", "algorithm", "seed", "score")
 EVENT_FILE_PREFIX = "events.out.tfevents."
+RECORD_HEADER, RECORD_CRC = struct.Struct("<QI"), struct.Struct("<I")
 # CleanRL's run folder; a --load-model re-evaluation adds "-eval" to it.
 CLEANRL_NAME = re.compile(
     r"^(?P<env_id>.+?)__(?P<algorithm>.+)__(?P<seed>-?\d+)__(?P<time>\d+)(?P<eval>-eval)?$"
@@ -314,21 +314,21 @@ def read_event_records(path: Path) -> tuple[list[bytes], bool]:
     error. A checksum that fails anywhere else raises CorruptEventFile.
     """
     buffer = path.read_bytes()
-    view = memoryview(buffer)
     payloads, position = [], 0
     while len(buffer) - position >= 12:
-        length, length_crc = struct.unpack_from("<QI", buffer, position)
+        length, length_crc = RECORD_HEADER.unpack_from(buffer, position)
         # A garbage length is the usual sign of a file that is not an event file at all.
-        if masked_crc32c(view[position : position + 8]) != length_crc:
+        if masked_crc32c(buffer[position : position + 8]) != length_crc:
             raise CorruptEventFile(
                 f"{path.name}: the record length at byte {position} fails its checksum"
             )
         end = position + 12 + length
         if end + 4 > len(buffer):
             break
-        if masked_crc32c(view[position + 12 : end]) != struct.unpack_from("<I", buffer, end)[0]:
+        payload = buffer[position + 12 : end]
+        if masked_crc32c(payload) != RECORD_CRC.unpack_from(buffer, end)[0]:
             raise CorruptEventFile(f"{path.name}: the record at byte {position} fails its checksum")
-        payloads.append(buffer[position + 12 : end])
+        payloads.append(payload)
         position = end + 4
     return payloads, position != len(buffer)
 
@@ -339,6 +339,9 @@ def scalar_value(value) -> float | None:
     if kind == "simple_value":
         return value.simple_value
     if kind == "tensor":
+        # Imported here: TensorBoard's TensorFlow stub takes 0.1 s to load, PyTorch logs need none.
+        from tensorboard.util import tensor_util
+
         array = tensor_util.make_ndarray(value.tensor)
         if array.size == 1 and array.dtype.kind in "biuf":
             return float(array.reshape(()))
@@ -441,7 +444,9 @@ def collect_runs(
     runs, skipped, notes, tags_seen = [], [], [], set()
     for folder in folders:
         if folder.reevaluation and not include_eval_runs:
-            reason = "a re-evaluation (--load-model), not a training run (--include-eval-runs)"
+            reason = (
+                "a re-evaluation (--load-model), not a training run; --include-eval-runs counts it"
+            )
             skipped.append({"run_dir": str(folder.path), "reason": reason})
             continue
         try:
@@ -857,7 +862,8 @@ def analyse(
     ]
     if few:
         notes.append(
-            f"{len(few)} groups have {FEW_RUNS} runs or fewer ({', '.join(few)}): their IQM trims "
+            f"{len(few)} group{'s have' if len(few) > 1 else ' has'} {FEW_RUNS} runs or fewer "
+            f"({', '.join(few)}): the IQM trims "
             "nothing (it equals the mean) and a bootstrap interval cannot reach past the runs' "
             "own range; more seeds give intervals that mean something"
         )
@@ -1105,8 +1111,8 @@ def new_figure(
     )
     axes = figure.subplots(1, panels, squeeze=False)[0]
     for ax in axes:  # every tick is a few artists to lay out and draw: a handful per axis
-        ax.xaxis.set_major_locator(MaxNLocator(5))
-        ax.yaxis.set_major_locator(MaxNLocator(5))
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        ax.yaxis.set_major_locator(MaxNLocator(4))
     return figure, axes
 
 
@@ -1216,7 +1222,7 @@ def plot_profile(profile: dict, path: Path, colors: dict) -> Path:
     ax.set_ylabel("fraction of runs with score > tau")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper right")  # profiles fall from (low tau, 1) to (high tau, 0)
     bands = " (bands: 95% CI)" if any(c["low"] is not None for c in profile["curves"]) else ""
     ax.set_title(f"performance profile over the aggregate's tasks{bands}")
     return save(figure, path)

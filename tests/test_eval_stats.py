@@ -692,6 +692,12 @@ def test_expected_return_curves_and_plot_labels(tmp_path, monkeypatch):
     labels = [line.get_label() for line in curves.axes[0].get_lines()]
     assert labels == ["a2c (IQM of 2 seeds)", "reinforce (1 seed)"]
     assert "bands" in curves._suptitle.get_text()
+    assert [ax.get_xlabel() for ax in curves.axes] == ["environment steps", "fraction of the run"]
+    # Runs of one length: the fraction-of-run panel would repeat the first; it is left out.
+    figures = captured_plots(
+        monkeypatch, stats, [r for r in runs if r.algorithm == "a2c"], tmp_path
+    )
+    assert len(figures["learning_curves_WindyGrid-v0.png"].axes) == 1
 
 
 def test_plots_with_one_run_per_algorithm(tmp_path, monkeypatch):
