@@ -694,9 +694,9 @@ def test_expected_return_curves_and_plot_labels(tmp_path, monkeypatch):
     assert "bands" in curves._suptitle.get_text()
     assert [ax.get_xlabel() for ax in curves.axes] == ["environment steps", "fraction of the run"]
     # Runs of one length: the fraction-of-run panel would repeat the first; it is left out.
-    figures = captured_plots(
-        monkeypatch, stats, [r for r in runs if r.algorithm == "a2c"], tmp_path
-    )
+    a2c = [r for r in runs if r.algorithm == "a2c"]
+    stats, _ = es.analyse(a2c, es.parse_references([], []), 200, 1)
+    figures = captured_plots(monkeypatch, stats, a2c, tmp_path)
     assert len(figures["learning_curves_WindyGrid-v0.png"].axes) == 1
 
 
