@@ -72,7 +72,7 @@ class Args:
     start_e: float = 1.0
     """the starting epsilon for exploration"""
     end_e: float = 0.05
-    """the ending epsilon for exploration"""
+    """the epsilon that exploration decays towards"""
     exploration_fraction: float = 0.5
     """the fraction of `total_timesteps` it takes from start_e to go end_e"""
     learning_starts: int = 1000

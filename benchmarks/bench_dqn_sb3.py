@@ -24,8 +24,9 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
-from dqn import evaluate  # noqa: E402
 from scripttools import read_scalars  # noqa: E402
+
+from dqn import evaluate  # noqa: E402
 
 THRESHOLD, EVAL_INTERVAL, EVAL_EPISODES = 475.0, 10_000, 10
 # rl-baselines3-zoo, hyperparams/dqn.yml, CartPole-v1: 128 gradient steps every 256 env steps
@@ -35,12 +36,14 @@ SB3_SETTINGS = dict(
     target_update_interval=10, train_freq=256, gradient_steps=128, exploration_fraction=0.16,
     exploration_final_eps=0.04, policy_kwargs=dict(net_arch=[256, 256]),
 )  # fmt: skip
-# dqn.py at the same update ratio: 128 gradient steps every 256 env steps
+# dqn.py with the zoo's settings, the same update ratio (128 gradient steps every 256 env
+# steps, the target copied before each training), SB3's Huber loss and gradient clipping at 10,
+# double DQN (dqn.py's default) and CleanRL's 120-84 MLP
 DQN_FLAGS = (
     "--total-timesteps 50000 --learning-rate 2.3e-3 --batch-size 64 --buffer-size 100000 "
     "--learning-starts 1000 --gamma 0.99 --target-network-frequency 256 --train-frequency 256 "
-    "--gradient-steps 128 --exploration-fraction 0.16 --end-e 0.04 --hidden-sizes 256 256 "
-    "--loss huber"
+    "--gradient-steps 128 --exploration-fraction 0.16 --end-e 0.04 --hidden-sizes 120 84 "
+    "--loss huber --max-grad-norm 10"
 )
 
 

@@ -8,6 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+import tyro
 from scripttools import assert_user_error, read_scalars, run_in_process, run_script
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -140,7 +141,7 @@ def test_the_exact_ruler_is_the_one_of_the_tabular_script():
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    flags = ["--total-timesteps", "3000", "--learning-starts", "500", "--eval-episodes", "20",
+    flags = ["--total-timesteps", "2000", "--learning-starts", "400", "--eval-episodes", "20",
              "--seed", "3", "--runs-dir", str(runs)]  # fmt: skip
     trained = run_in_process("dqn.py", *flags, "--save-model")
     # the same seed again, recording videos: no logged number may change
@@ -163,7 +164,7 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     ]
     run_dir = summary["run_dir"]
     assert os.path.basename(run_dir).startswith("WindyGrid-v0__dqn__3__")
-    assert summary["env_steps"] == 3000
+    assert summary["env_steps"] == 2000
     assert "greedy policy (?: never visited):" in result.stdout and "# # # #" in result.stdout
     scalars = read_scalars(run_dir)
     lengths = scalars["charts/episodic_length"]
@@ -173,9 +174,9 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     epsilons = [v for _, v in scalars["charts/epsilon"]]
     assert epsilons[0] < 1.0 and all(a >= b for a, b in zip(epsilons, epsilons[1:], strict=False))
     assert epsilons[-1] == pytest.approx(0.05)  # the schedule ends at half the budget
-    # one loss point per 100 steps once learning has started (step 500)
+    # one loss point per 100 steps once learning has started (after step 400)
     loss_steps = [step for step, _ in scalars["losses/td_loss"]]
-    assert loss_steps == list(range(600, 3001, 100))
+    assert loss_steps == list(range(500, 2001, 100))
     assert [step for step, _ in scalars["losses/q_values"]] == loss_steps
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 20 and np.mean(evals) == pytest.approx(summary["eval_mean_return"], 1e-4)
@@ -185,7 +186,7 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     assert summary["eval_expected_return"] <= 80.2079 + 1e-6
     # the noise-free learning curve: one point at each of the 10 progress reports
     curve = scalars["charts/expected_return"]
-    assert [step for step, _ in curve] == list(range(300, 3001, 300))
+    assert [step for step, _ in curve] == list(range(200, 2001, 200))
     assert curve[-1][1] == pytest.approx(summary["eval_expected_return"], abs=1e-4)
     regret = scalars["charts/regret"]
     assert [step for step, _ in regret] == steps
@@ -240,6 +241,14 @@ def test_runs_on_box_observations(tmp_path):
     assert [step for step, _ in scalars["charts/greedy_return"]] == [300, 600]
     assert [step for step, _ in scalars["charts/train_seconds"]] == [300, 600]
     assert "greedy policy" not in result.stdout
+
+
+def test_help_states_each_default_once(capsys):
+    with pytest.raises(SystemExit):
+        tyro.cli(Args, args=["--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "(default: the env's limit; 1000 where it has none)" in help_text
+    assert "none) (default: None)" not in help_text
 
 
 def test_bad_input_is_one_clear_line(tmp_path):
