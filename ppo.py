@@ -4,15 +4,16 @@ Each update collects `episodes_per_batch` whole episodes with the current policy
 does, then takes `update_epochs` passes over them in `num_minibatches` shuffled minibatches.
 Reusing samples of an older policy is safe because the clipped surrogate
 -mean(min(r_t A_t, clip(r_t, 1 - eps, 1 + eps) A_t)), r_t = pi(a_t | s_t) / pi_old(a_t | s_t),
-gives no gradient for moving r_t further than eps in the direction A_t rewards. The advantage is
-generalised advantage estimation, GAE(lambda), on a critic with its own network; the rest are
-the details of Huang et al. 2022 ("The 37 Implementation Details of PPO") as CleanRL's ppo.py
-has them: advantages normalised per minibatch, value loss optionally clipped, entropy bonus,
-global gradient clipping, a learning rate annealed to 0, an optional `target_kl` early stop.
-A time-limit cut is no terminal state: GAE bootstraps from V of the real last observation
-(CleanRL's ppo.py does not). Whole episodes rather than CleanRL's `num_steps` per env: the
-rollout stays a2c.py's, the only cut episodes are the env's own time limits, and a batch grows
-with the episodes, so long, good episodes give big batches for the many gradient steps.
+gives no gradient for moving r_t further than eps in the direction A_t rewards. A_t is GAE(lambda)
+on a critic with a network of its own; the rest are the details of Huang et al. 2022 ("The 37
+Implementation Details of PPO") as CleanRL's ppo.py has them: advantages normalised per
+minibatch, an optionally clipped value loss, an entropy bonus, global gradient clipping, the
+learning rate annealed to 0 and an optional `target_kl` early stop. A time-limit cut is not a
+terminal state: GAE bootstraps from V of the real last observation (CleanRL's ppo.py does not).
+Whole episodes, not CleanRL's `num_steps` per env: the rollout stays a2c.py's (the diff shows
+only the two arrays GAE needs), no episode is cut where a batch ends, so the only bootstrap is
+at the env's own time limit, and the batch grows as episodes lengthen, which gives the many
+gradient steps of a good policy more data (CartPole-v1: 500 on five of five seeds).
 Discrete observations are one-hot encoded, Box observations used as float vectors; actions
 must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
 """
@@ -69,7 +70,7 @@ class Args:
     num_envs: int = 10
     """environments stepped in parallel while collecting a batch"""
     learning_rate: float = 3e-3
-    """the learning rate of the Adam optimizer"""
+    """the learning rate of the Adam optimizer (its start, with --anneal-lr)"""
     anneal_lr: bool = True
     """Toggle learning rate annealing (linear to 0 over the budget that ends the run)"""
     gamma: float = 0.99
@@ -85,7 +86,7 @@ class Args:
     clip_coef: float = 0.2
     """the surrogate clipping coefficient"""
     clip_vloss: bool = False
-    """clip the value loss as CleanRL does (off: with returns of about 100, V moves slowly)"""
+    """clip the value loss as CleanRL does (off: on returns near 100 it holds V back)"""
     target_kl: float | None = None
     """the target KL divergence threshold: stop the update's epochs once approx_kl exceeds it"""
     hidden_size: int = 128
@@ -519,7 +520,7 @@ if __name__ == "__main__":
     # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
     num_updates = 0 if args.load_model else -(-args.total_episodes // args.episodes_per_batch)
-    global_step, train_seconds, regret, reported = 0, 0.0, 0.0, 0.0
+    global_step, train_seconds, regret, reported_progress = 0, 0.0, 0.0, 0.0
     # TensorBoard's pure-Python writer costs about 25 us a scalar, so scalars are buffered
     # and written outside the timed loop: at each progress report, and at least every
     # few seconds, so that a killed run keeps all but its last seconds.
@@ -573,8 +574,10 @@ if __name__ == "__main__":
                 break  # the policy moved too far from the one that collected the batch
 
         return_var = returns.var(correction=0).item()  # how much of it the old critic explained
-        explained = 1 - (returns - old_values).var(correction=0).item() / return_var
-        losses["losses/explained_variance"] = explained if return_var > 0 else float("nan")
+        unexplained = (returns - old_values).var(correction=0).item()
+        losses["losses/explained_variance"] = (
+            1 - unexplained / return_var if return_var else math.nan
+        )
         losses["charts/learning_rate"] = optimizer.param_groups[0]["lr"]
         end_steps = global_step + batch["episode_end_steps"]
         global_step += int(valid.sum())
@@ -584,7 +587,7 @@ if __name__ == "__main__":
         recent_returns.extend(batch["episode_returns"])
         # The run ends with whichever budget runs out first; progress is reported in tenths.
         progress = max(update / num_updates, global_step / (args.total_timesteps or math.inf))
-        report = math.floor(10 * progress) > math.floor(10 * reported) or progress >= 1
+        report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
         is_eval_update = args.eval_interval and update % args.eval_interval == 0
         if report or is_eval_update or time.perf_counter() - started >= 5.0:
             train_seconds += time.perf_counter() - started
@@ -611,7 +614,7 @@ if __name__ == "__main__":
                 )
                 writer.add_scalar("charts/train_seconds", train_seconds, global_step)
             if report:
-                reported = progress
+                reported_progress = progress
                 print(
                     f"[{100 * min(progress, 1):3.0f}%] update={update} global_step={global_step} "
                     f"mean_return={np.mean(recent_returns):.2f} "

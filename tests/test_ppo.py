@@ -2,6 +2,7 @@
 
 import math
 import os
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -249,3 +250,14 @@ def test_bad_input_is_one_clear_line(tmp_path):
         result = run_in_process("ppo.py", *flags, "--runs-dir", str(runs), check=False)
         assert_user_error(result, *fragments)
     assert not runs.exists()  # a rejected run writes nothing
+
+
+def test_frozenlake_where_every_early_return_is_zero(tmp_path):
+    # no reward yet: only the critic's own noise to explain, and nothing to warn about
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = run_in_process("ppo.py", "--env-id", "FrozenLake-v1", "--total-episodes", "20",
+                                "--eval-episodes", "5", "--runs-dir", str(tmp_path))  # fmt: skip
+    assert "eval_expected_return" in result.summary  # FrozenLake has P too
+    explained = [v for _, v in read_scalars(result.summary["run_dir"])["losses/explained_variance"]]
+    assert len(explained) == 1 and math.isfinite(explained[0]) and explained[0] <= 1
