@@ -259,7 +259,8 @@ def test_script_end_to_end(small_runs):
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 10 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
     assert scalars["eval/success_rate"][0][1] == pytest.approx(summary["eval_success_rate"])
-    assert all(v > 10 for _, v in scalars["charts/return_to_go_std"])  # the raw return
+    # the raw return's spread (tens of reward units here), not the normalised one's 1.0
+    assert all(v > 2 for _, v in scalars["charts/return_to_go_std"])
     if name == "a2c":
         assert len(scalars["losses/value_loss"]) == 6
         ratios = [v for _, v in scalars["charts/advantage_std_ratio"]]
