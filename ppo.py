@@ -90,7 +90,7 @@ class Args:
     target_kl: float | None = None
     """the target KL divergence threshold: stop the update's epochs once approx_kl exceeds it"""
     hidden_size: int = 128
-    """units in the hidden layer"""
+    """units in the hidden layer (the actor's, and the critic's own)"""
     max_grad_norm: float = 0.5
     """the maximum norm for the gradient clipping"""
     value_coef: float = 0.5
