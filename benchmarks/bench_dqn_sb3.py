@@ -36,9 +36,10 @@ SB3_SETTINGS = dict(
     target_update_interval=10, train_freq=256, gradient_steps=128, exploration_fraction=0.16,
     exploration_final_eps=0.04, policy_kwargs=dict(net_arch=[256, 256]),
 )  # fmt: skip
-# dqn.py with the zoo's settings, the same update ratio (128 gradient steps every 256 env
-# steps, the target copied before each training), SB3's Huber loss and gradient clipping at 10,
-# double DQN (dqn.py's default) and CleanRL's 120-84 MLP
+# dqn.py with the zoo's settings at the same update ratio (128 gradient steps every 256 env
+# steps; the target copied before each training, as SB3's every-10-steps copy amounts to),
+# SB3's Huber loss and gradient clipping at 10, double DQN (dqn.py's default) and CleanRL's
+# 120-84 MLP
 DQN_FLAGS = (
     "--total-timesteps 50000 --learning-rate 2.3e-3 --batch-size 64 --buffer-size 100000 "
     "--learning-starts 1000 --gamma 0.99 --target-network-frequency 256 --train-frequency 256 "
