@@ -526,6 +526,7 @@ if __name__ == "__main__":
             if terminated or truncated:
                 pending_logs.append((global_step, current_return, current_length, epsilon))
                 recent_returns.append(current_return)
+                # one env, reset here: no vector-env autoreset step ever enters the buffer
                 obs, _ = env.reset()
                 current_return, current_length = 0.0, 0
 
