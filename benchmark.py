@@ -7,7 +7,7 @@ expected return of the greedy policy (mean and range over seeds, on envs with a 
 model), then the sampled IQM and mean with their 95% intervals, success rate and training
 seconds.
 
-    python benchmark.py                                 # 3 scripts x 5 seeds on WindyGrid-v0
+    python benchmark.py                                 # 5 scripts x 5 seeds on WindyGrid-v0
     python benchmark.py --extra-args "--total-episodes 500"
     python benchmark.py --backend ray --ray-address ray://head:10001
 """
@@ -38,7 +38,13 @@ SWEEP_FLAGS = ("--seed", "--env-id", "--runs-dir")
 
 @dataclass
 class Args:
-    scripts: tuple[str, ...] = ("qlearning_tabular.py", "reinforce.py", "a2c.py")
+    scripts: tuple[str, ...] = (
+        "qlearning_tabular.py",
+        "dqn.py",
+        "reinforce.py",
+        "a2c.py",
+        "ppo.py",
+    )
     """the algorithm scripts to run"""
     env_ids: tuple[str, ...] = ("WindyGrid-v0",)
     """the environments to run every script on"""

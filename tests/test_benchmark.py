@@ -37,7 +37,9 @@ def test_default_seeds_and_bad_flags(tmp_path):
                         check=False)  # fmt: skip
     assert result.returncode == 0
     seeds = [re.search(r"--seed (\d+)", line).group(1) for line in result.stdout.splitlines()]
-    assert seeds == ["4", "5", "6"] * 3
+    assert seeds == ["4", "5", "6"] * 5  # the five default scripts
+    scripts = [line.split()[1] for line in result.stdout.splitlines()][::3]
+    assert scripts == ["qlearning_tabular.py", "dqn.py", "reinforce.py", "a2c.py", "ppo.py"]
     bad = run_script("benchmark.py", "--scripts", "nope.py", "--workers", "0", check=False)
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
     assert bad.stderr.strip().startswith("error:") and "nope.py" in bad.stderr

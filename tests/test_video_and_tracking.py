@@ -17,11 +17,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import envs
 
-SCRIPTS = ["qlearning_tabular", "reinforce", "a2c"]
+SCRIPTS = ["qlearning_tabular", "reinforce", "a2c", "ppo"]  # tests/test_dqn.py has dqn.py's
+ALL_SCRIPTS = [*SCRIPTS, "dqn"]
 SHORT = {
     "qlearning_tabular": ["--total-episodes", "300"],
     "reinforce": ["--total-episodes", "100"],
     "a2c": ["--total-episodes", "100"],
+    "ppo": ["--total-episodes", "100"],
 }
 
 
@@ -105,7 +107,7 @@ def test_make_vec_keeps_the_render_mode():
         gym.make_vec("WindyGrid-v0", num_envs=2, render_mode="human")
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.parametrize("name", ALL_SCRIPTS)
 def test_every_script_has_both_flags(name, capsys):
     with pytest.raises(SystemExit):
         tyro.cli(importlib.import_module(name).Args, args=["--help"])
@@ -115,7 +117,7 @@ def test_every_script_has_both_flags(name, capsys):
         assert flag in help_text
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.parametrize("name", ALL_SCRIPTS)
 def test_missing_packages_are_one_clear_line_before_any_run(name, tmp_path, monkeypatch):
     runs = tmp_path / "runs"
     monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
