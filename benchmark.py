@@ -14,6 +14,7 @@ seconds.
 
 import json
 import logging
+import math
 import os
 import re
 import shlex
@@ -333,12 +334,20 @@ def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> s
     (its summary's eval_expected_return: no sampling noise, so the spread is the seeds'); then
     eval_stats' IQM and mean of the sampled evaluation returns with their intervals."""
 
-    def over_seeds(key, rows, spread=False):
-        values = [float(row[key]) for row in rows if key in row]
+    def values_of(key, group):
+        rows = summaries.get((group["env_id"], group["algorithm"]), [])
+        return [float(row[key]) for row in rows if key in row]
+
+    def over_seeds(key, group, spread=False):
+        values = values_of(key, group)
         if not values:
             return "-"
         mean = f"{sum(values) / len(values):.3f}"
         return f"{mean} [{min(values):.3f}, {max(values):.3f}]" if spread else mean
+
+    def headline(group):  # best exact expected return first; groups without one keep their order
+        values = values_of("eval_expected_return", group)
+        return -sum(values) / len(values) if values else math.inf
 
     def cell(metric):
         if metric["ci_low"] is None:
@@ -350,14 +359,15 @@ def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> s
         "| mean [95% CI] | success rate | train seconds |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for group in stats["groups"]:
-        rows = summaries.get((group["env_id"], group["algorithm"]), [])
+    env_order = list(dict.fromkeys(group["env_id"] for group in stats["groups"]))
+    groups = sorted(stats["groups"], key=lambda g: (env_order.index(g["env_id"]), headline(g)))
+    for group in groups:
         iqm, mean = group["metrics"]["iqm"], group["metrics"]["mean"]
         lines.append(
             f"| {group['env_id']} | {group['algorithm']} | {group['n_runs']} "
-            f"| {over_seeds('eval_expected_return', rows, spread=True)} | {cell(iqm)} "
-            f"| {cell(mean)} | {over_seeds('eval_success_rate', rows)} "
-            f"| {over_seeds('train_seconds', rows)} |"
+            f"| {over_seeds('eval_expected_return', group, spread=True)} | {cell(iqm)} "
+            f"| {cell(mean)} | {over_seeds('eval_success_rate', group)} "
+            f"| {over_seeds('train_seconds', group)} |"
         )
     return "\n".join(lines)
 

@@ -186,6 +186,24 @@ def test_head_to_head_leads_with_the_exact_expected_return():
     assert cells == ["CartPole-v1", "a2c", "1", "-", "500.00", "500.00", "-", "10.000"]
 
 
+def test_head_to_head_ranks_by_the_exact_expected_return_within_each_env():
+    def group(env_id, algorithm, iqm):
+        point = {"point": iqm, "ci_low": None, "ci_high": None}
+        return {"env_id": env_id, "algorithm": algorithm, "n_runs": 1,
+                "metrics": {"iqm": point, "mean": point}}  # fmt: skip
+
+    # eval_stats orders by the sampled IQM; the exact figure says otherwise
+    groups = [("WindyGrid-v0", "noisy", 80.3), ("WindyGrid-v0", "exact", 79.9),
+              ("CartPole-v1", "b", 500.0), ("CartPole-v1", "a", 400.0)]  # fmt: skip
+    stats = {"groups": [group(*g) for g in groups]}
+    summaries = {
+        ("WindyGrid-v0", "noisy"): [{"eval_expected_return": "79.5"}],
+        ("WindyGrid-v0", "exact"): [{"eval_expected_return": "79.9"}],
+    }
+    rows = benchmark.head_to_head(stats, summaries).splitlines()[2:]
+    assert [row.split("|")[2].strip() for row in rows] == ["exact", "noisy", "b", "a"]
+
+
 def test_help_prints_each_default_once(capsys):
     with pytest.raises(SystemExit):
         tyro.cli(benchmark.Args, args=["--help"])
