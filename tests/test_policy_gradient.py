@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import ROOT, assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import ROOT, assert_user_error, read_scalars, run_in_process
 
 import a2c
 import envs
@@ -343,7 +343,7 @@ def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small
 
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
 def test_runs_on_a_box_observation_env(name, tmp_path):
-    result = run_script(
+    result = run_in_process(
         f"{name}.py", "--env-id", "CartPole-v1", "--total-episodes", "20", "--num-envs", "4",
         "--episodes-per-batch", "4", "--eval-episodes", "4", "--eval-interval", "2",
         "--runs-dir", str(tmp_path),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import assert_user_error, read_scalars, run_in_process
 
 import envs  # noqa: F401  (registers WindyGrid-v0)
 from qlearning_tabular import (
@@ -128,7 +128,7 @@ def test_same_seed_same_returns_in_a_new_folder(small_run):
 
 
 def test_different_seeds_differ(small_run, tmp_path):
-    other = run_script(
+    other = run_in_process(
         "qlearning_tabular.py", "--total-episodes", "400", "--eval-episodes", "1",
         "--seed", "4", "--runs-dir", str(tmp_path),
     )  # fmt: skip
@@ -235,7 +235,7 @@ def test_a_short_run_marks_the_states_it_never_visited(tmp_path):
 def test_a_runs_dir_that_is_a_file_is_one_clear_line(tmp_path):
     not_a_folder = tmp_path / "runs"
     not_a_folder.write_text("")
-    result = run_script(
+    result = run_in_process(
         "qlearning_tabular.py", "--total-episodes", "5", "--runs-dir", str(not_a_folder),
         check=False,
     )  # fmt: skip
@@ -245,7 +245,7 @@ def test_a_runs_dir_that_is_a_file_is_one_clear_line(tmp_path):
 def test_a_table_of_the_wrong_shape_is_rejected(tmp_path):
     table = tmp_path / "q_table.npy"
     np.save(table, np.zeros((16, 4)))
-    result = run_script(
+    result = run_in_process(
         "qlearning_tabular.py", "--load-model", str(table), "--runs-dir", str(tmp_path / "r"),
         check=False,
     )  # fmt: skip
