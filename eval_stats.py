@@ -41,11 +41,13 @@ holding every input, or beside the run folder when that is a run: never inside a
 import csv
 import json
 import math
+import multiprocessing
 import os
 import re
 import struct
 import zlib
 from collections.abc import Callable, Hashable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -1257,22 +1259,30 @@ def file_safe(name: str) -> str:
     return re.sub(r"[^\w.-]", "_", name)
 
 
-def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[Path]:
+def draw(job: tuple) -> Path:
+    plot, args = job
+    return plot(*args)
+
+
+def plot_jobs(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[tuple]:
+    """Every figure as (plot function, its arguments), drawn from arrays computed here."""
     colors = algorithm_colors({run.algorithm for run in runs})
-    written = []
+    jobs = []
     if stats["aggregate"]:
         title = (
             "aggregate over tasks, normalised score (100 = expert), 95% stratified bootstrap CIs"
         )
-        written.append(
-            plot_intervals(stats["aggregate"], title, out_dir / "interval_estimates.png", colors)
+        jobs.append(
+            (
+                plot_intervals,
+                (stats["aggregate"], title, out_dir / "interval_estimates.png", colors),
+            )
         )
     for env_id in sorted({run.env_id for run in runs}):
         entries = [e for e in stats["groups"] if e["env_id"] == env_id]
         path = out_dir / f"interval_estimates_{file_safe(env_id)}.png"
-        written.append(
-            plot_intervals(entries, f"{env_id}: raw score, 95% bootstrap CIs", path, colors)
-        )
+        title = f"{env_id}: raw score, 95% bootstrap CIs"
+        jobs.append((plot_intervals, (entries, title, path, colors)))
         with_curves = [run for run in runs if run.env_id == env_id and run.curve is not None]
         fraction = len({run.curve[0][-1] for run in with_curves}) > 1  # runs differ in length
         panels = {}
@@ -1284,15 +1294,26 @@ def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int
         if panels:
             path = out_dir / f"learning_curves_{file_safe(env_id)}.png"
             tag = with_curves[0].curve_tag
-            written.append(plot_learning_curves(env_id, tag, panels, path, colors))
+            jobs.append((plot_learning_curves, (env_id, tag, panels, path, colors)))
     if stats["performance_profile"]:
-        written.append(
-            plot_profile(stats["performance_profile"], out_dir / "performance_profile.png", colors)
-        )
+        path = out_dir / "performance_profile.png"
+        jobs.append((plot_profile, (stats["performance_profile"], path, colors)))
     if stats["probability_of_improvement"]:
         path = out_dir / "probability_of_improvement.png"
-        written.append(plot_improvement(stats["probability_of_improvement"], path, colors))
-    return written
+        jobs.append((plot_improvement, (stats["probability_of_improvement"], path, colors)))
+    return jobs
+
+
+def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[Path]:
+    jobs = plot_jobs(stats, runs, out_dir, seed)
+    workers = min(len(jobs), len(os.sched_getaffinity(0)))
+    if workers < 2:
+        return [draw(job) for job in jobs]
+    # Each figure costs about a tenth of a second of Agg drawing, and they are independent:
+    # drawn on every core at once. fork: the children inherit the imports and the arrays.
+    context = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        return list(pool.map(draw, jobs))
 
 
 def validate(args: Args) -> dict[str, tuple[float, float]]:

@@ -668,7 +668,8 @@ def captured_plots(monkeypatch, stats, runs, tmp_path):
     """write_plots' figures, by file name, without rendering them."""
     figures = {}
     monkeypatch.setattr(es, "save", lambda figure, path: figures.setdefault(path.name, figure))
-    es.write_plots(stats, runs, tmp_path, seed=1)
+    for job in es.plot_jobs(stats, runs, tmp_path, seed=1):
+        es.draw(job)
     return figures
 
 
