@@ -8,7 +8,7 @@ model), then the sampled IQM and mean with their 95% intervals, success rate and
 seconds.
 
     python benchmark.py                                 # 5 scripts x 5 seeds on WindyGrid-v0
-    python benchmark.py --extra-args "--total-episodes 500"
+    python benchmark.py --scripts reinforce.py a2c.py ppo.py --extra-args "--total-episodes 500"
     python benchmark.py --backend ray --ray-address ray://head:10001
 """
 
