@@ -1306,11 +1306,13 @@ def plot_jobs(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) 
 
 def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[Path]:
     jobs = plot_jobs(stats, runs, out_dir, seed)
-    workers = min(len(jobs), len(os.sched_getaffinity(0)))
-    if workers < 2:
-        return [draw(job) for job in jobs]
     # Each figure costs about a tenth of a second of Agg drawing, and they are independent:
-    # drawn on every core at once. fork: the children inherit the imports and the arrays.
+    # drawn on every core at once. fork: the children inherit the imports and the arrays
+    # (macOS has no sched_getaffinity, Windows no fork: there the figures are drawn in turn).
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    workers = min(len(jobs), cores)
+    if workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return [draw(job) for job in jobs]
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
         return list(pool.map(draw, jobs))
