@@ -19,16 +19,20 @@ partial, falls back to charts/episodic_return and is named in the report); --sco
 run's values of it into one number:
   last-eval  mean of the values logged at the tag's last step: the final evaluation
   mean       mean of all values
-  last-n     mean of the last --last-n values
+  last-n     mean of the last --last-n values (giving --last-n alone means --score last-n)
   max        the largest value
   auto       mean for eval/episodic_return (this project logs one block of evaluation
              episodes), last-n for charts/episodic_return, last-eval for any other tag
 
 Normalised score = 100 * (score - random) / (expert - random), by env id whatever the tag
 (built in: WindyGrid-v0, CartPole-v1, Hopper-v5; --random-score / --expert-score add more).
+An env id's Gymnasium module prefix is dropped: envs:WindyGrid-v0 is the task WindyGrid-v0.
 
 Output: stats.json, scores.csv and the plots in --out; by default _stats in the deepest folder
-holding every input, or beside the run folder when that is a run: never inside a run.
+holding every input, or beside the run folder when that is a run: never inside a run. A call
+into a folder that already holds eval_stats' results removes the files of theirs that it does
+not write again (files named as eval_stats names its outputs, nothing else), so the folder
+holds exactly this call's results.
 
     python eval_stats.py runs/                                  # this project
     python eval_stats.py runs/ --tag charts/expected_return     # exact return, last report
@@ -82,14 +86,16 @@ class Args:
     """TensorBoard scalar to score (see above)"""
     score: Literal["auto", "last-eval", "mean", "last-n", "max"] = "auto"
     """how a run's values of the tag become its score (see above)"""
-    last_n: int = 100
-    """values averaged by --score last-n"""
+    last_n: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 100)")
+    ] = None
+    """values averaged by --score last-n; given, it means --score last-n (other --score: error)"""
     include_eval_runs: bool = False
     """also score re-evaluation runs (`...-eval` folders, written by --load-model)"""
     reps: int = 50_000
     """bootstrap resamples per confidence interval"""
     seed: int = 1
-    """seed of the bootstrap: same seed, same intervals"""
+    """seed of the bootstrap, in [0, 2**32 - 1]: same seed, same intervals"""
     random_score: Annotated[
         tuple[str, ...], tyro.conf.arg(metavar="ENV=VALUE ...", help_behavior_hint="")
     ] = ()
@@ -137,6 +143,8 @@ BAND_REPS = 2_000
 CURVE_REPS = 500
 REPS_BLOCK = 2_500
 SMOOTH_EPISODES = 50
+LAST_N = 100
+SEED_MAX = 2**32 - 1  # np.random.seed's range, which the scripts' --seed shares
 CURVE_POINTS = 100
 PROFILE_POINTS = 101
 FEW_RUNS = 3
@@ -149,6 +157,14 @@ CLEANRL_NAME = re.compile(
 )
 # SB3's `{tb_log_name}_{n}` below `tensorboard_log`; n counts runs of that name (1, 2, ...).
 SB3_NAME = re.compile(r"^(?P<algorithm>.+)_(?P<seed>\d+)$")
+# Gymnasium's "module:EnvId" imports module, then makes EnvId: the prefix names no other task.
+MODULE_PREFIX = re.compile(r"^[A-Za-z_][\w.]*:")
+# Every file eval_stats writes in --out (plot names come from file_safe): what a later call
+# into the same folder may remove, and all it may remove.
+OUTPUT_NAME = re.compile(
+    r"stats\.json|scores\.csv|(?:interval_estimates(?:_[\w.-]+)?|learning_curves_[\w.-]+"
+    r"|performance_profile|probability_of_improvement)\.png"
+)
 
 
 # ---------------------------------------------------------------------------------------
@@ -163,6 +179,11 @@ class RunFolder:
     algorithm: str
     seed: int
     reevaluation: bool
+
+
+def task_id(env_id: str) -> str:
+    """The env id without a Gymnasium module prefix: envs:WindyGrid-v0 is WindyGrid-v0."""
+    return MODULE_PREFIX.sub("", env_id, count=1)
 
 
 def holds_event_files(folder: Path) -> bool:
@@ -187,8 +208,29 @@ def default_out(inputs: Sequence[str]) -> Path:
     return outside_runs(Path(os.path.commonpath(folders))) / "_stats"
 
 
-def check_out(out_dir: Path) -> None:
-    """Refuse an --out that cannot be a statistics folder, before any work is done."""
+def earlier_outputs(out_dir: Path) -> list[Path]:
+    """The files an earlier call wrote in out_dir, which this call replaces or removes: those
+    named as eval_stats names its outputs. They are eval_stats' if its stats.json is, with
+    eval_stats' keys; otherwise they are someone else's, and out_dir is refused."""
+    named = []
+    try:
+        named = sorted(path for path in out_dir.iterdir() if OUTPUT_NAME.fullmatch(path.name))
+        earlier = json.loads((out_dir / "stats.json").read_text()) if named else {}
+    except (OSError, ValueError):  # no folder yet; or a stats.json that is not JSON
+        earlier = {}
+    if named and not (isinstance(earlier, dict) and {"groups", "settings"} <= earlier.keys()):
+        raise SystemExit(
+            f"error: --out {out_dir} holds {', '.join(path.name for path in named)}, which "
+            "eval_stats did not write: choose a folder of its own"
+        )
+    return [path for path in named if path.is_file() and not path.is_symlink()]
+
+
+def check_out(
+    out_dir: Path, folders: Sequence[str] = (), tables: Sequence[Path] = ()
+) -> list[Path]:
+    """Refuse an --out that cannot be a statistics folder, before any work is done; return
+    the files an earlier call wrote there."""
     existing = next(p for p in [out_dir, *out_dir.parents] if p.exists())
     if not existing.is_dir():
         raise SystemExit(f"error: --out {out_dir}: {existing} is a file, not a folder")
@@ -196,6 +238,19 @@ def check_out(out_dir: Path) -> None:
         raise SystemExit(f"error: --out {out_dir}: {existing} is not writable")
     if outside_runs(out_dir.absolute()) != out_dir.absolute():
         raise SystemExit(f"error: --out {out_dir} is inside a run folder: choose one beside it")
+    for folder in folders:  # find_runs skips --out: it would find no runs there
+        if os.path.realpath(folder) == os.path.realpath(out_dir):
+            raise SystemExit(
+                f"error: --out {out_dir} is the folder searched for runs: "
+                f"choose one of its own, e.g. {Path(folder) / '_stats'}"
+            )
+    for table in tables:
+        if os.path.realpath(table) == os.path.realpath(out_dir / "scores.csv"):
+            raise SystemExit(
+                f"error: --out {out_dir} would overwrite the score table {table} with its "
+                "scores.csv: choose another --out"
+            )
+    return earlier_outputs(out_dir)
 
 
 def compile_pattern(pattern: str, env_id: str | None, algorithm: str | None) -> re.Pattern:
@@ -264,7 +319,7 @@ def find_runs(
                 real,
                 RunFolder(
                     path,
-                    env_id or names["env_id"],
+                    task_id(env_id or names["env_id"]),
                     algorithm or names["algorithm"],
                     seed,
                     names["reevaluation"],
@@ -407,7 +462,7 @@ class ScoredRun:
 
 
 def run_score(
-    scalars: dict, tag: str | None, score: str = "auto", last_n: int = 100
+    scalars: dict, tag: str | None, score: str = "auto", last_n: int = LAST_N
 ) -> tuple[float, str]:
     """A run's score and the tag it came from; LookupError with the reason when it has none."""
     candidates = [tag] if tag else [EVAL_TAG, TRAIN_TAG]
@@ -439,7 +494,7 @@ def collect_runs(
     folders: Sequence[RunFolder],
     tag: str | None = None,
     score: str = "auto",
-    last_n: int = 100,
+    last_n: int = LAST_N,
     include_eval_runs: bool = False,
 ) -> tuple[list[ScoredRun], list[dict], list[str]]:
     """Score every run; runs without a score are listed as skipped with the reason."""
@@ -511,6 +566,7 @@ def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> l
     runs = []
     for line, row in enumerate(rows, start=2):
         cells = {c: given.get(c) or (row.get(c) or "").strip() for c in CSV_COLUMNS}
+        cells["env_id"] = task_id(cells["env_id"])
         try:
             seed, value = int(cells["seed"]), float(cells["score"])
         except ValueError:
@@ -550,6 +606,7 @@ def parse_references(
     ):
         for item in flags:
             env_id, _, text = item.partition("=")  # split at the first "=": values may be negative
+            env_id = task_id(env_id)
             try:
                 value = float(text)
             except ValueError:
@@ -945,15 +1002,30 @@ def performance_profile(
 
 
 def binned_curve(x: np.ndarray, y: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Mean of y in each bin of x; a bin without episodes holds the previous bin's level."""
-    inside = x <= edges[-1]
+    """Mean of y in each bin of x; a bin without values holds the level before it: the
+    previous bin's, or for the first bins the last value before the grid (else the first
+    bin's that has values)."""
+    before = x < edges[0]
+    inside = ~before & (x <= edges[-1])
     bins = len(edges) - 1
     index = np.clip(np.searchsorted(edges, x[inside], side="right") - 1, 0, bins - 1)
     sums = np.bincount(index, y[inside], minlength=bins)
     counts = np.bincount(index, minlength=bins)
-    last_filled = np.maximum.accumulate(np.where(counts > 0, np.arange(bins), -1))
-    last_filled[last_filled < 0] = np.argmax(counts > 0)  # before the first episode ends
-    return sums[last_filled] / counts[last_filled]
+    filled = counts > 0
+    # Level 0 is the one carried in from before the grid; bin i's mean is level i + 1.
+    carried = y[before][-1] if before.any() else np.nan
+    levels = np.concatenate([[carried], np.divide(sums, counts, out=sums, where=filled)])
+    last_filled = np.maximum.accumulate(np.where(filled, np.arange(1, bins + 1), 0))
+    if not before.any():
+        last_filled[last_filled == 0] = np.argmax(filled) + 1  # before the first value
+    return levels[last_filled]
+
+
+def shared_span(xs: Sequence[np.ndarray]) -> tuple[float, float] | None:
+    """The x range every run covers, from the latest first value to the earliest last one;
+    None when a run ends before another's first value, and an IQM across them has no x."""
+    low, high = max(x[0] for x in xs), min(x[-1] for x in xs)
+    return (low, high) if low < high else None
 
 
 def moving_average(y: np.ndarray, window: int) -> np.ndarray:
@@ -974,34 +1046,34 @@ def learning_curves(
     fraction of the run: a second panel that differs from the first only if runs differ in
     length.
 
-    Several seeds: each is binned onto a common grid (100 points of steps up to the shortest
-    run, or of the run's fraction) and the IQM across seeds is drawn with a bootstrap band.
-    One seed: its values, as a 50-value moving average if smooth (per-episode returns are
-    noisy; a tag of evaluation means or exact returns is not). Each panel is (x, point, low,
-    high).
+    Several seeds: each is binned onto a common grid (100 points over the span of steps, or
+    of the run's fraction, that every seed covers: no seed's curve is extended before its
+    first or past its last value) and the IQM across seeds is drawn with a bootstrap band.
+    One seed, or seeds that share no span (one ends before another's first value): each
+    seed's values, as a 50-value moving average if smooth (per-episode returns are noisy; a
+    tag of evaluation means or exact returns is not). Each panel is a list of lines (x, point,
+    low, high): one, or one per seed.
     """
     fractions = [
         steps / steps[-1] if steps[-1] > 0 else np.zeros(len(steps)) for steps, _ in curves
     ]
-    if len(curves) == 1:
-        (steps, returns), fraction_of_run = curves[0], fractions[0]
-        shown = moving_average(returns, SMOOTH_EPISODES) if smooth else returns
-        panels = ((steps, shown, None, None), (fraction_of_run, shown, None, None))
-        return panels[: 1 + fraction]
     panels = []
-    grids = [
-        (
-            [steps for steps, _ in curves],
-            np.linspace(0, min(s[-1] for s, _ in curves), CURVE_POINTS + 1),
-        ),
-        (fractions, np.linspace(0.0, 1.0, CURVE_POINTS + 1)),
-    ]
-    for xs, edges in grids[: 1 + fraction]:
+    for xs in ([steps for steps, _ in curves], fractions)[: 1 + fraction]:
+        span = shared_span(xs) if len(curves) > 1 else None
+        if span is None:
+            panels.append(
+                [
+                    (x, moving_average(y, SMOOTH_EPISODES) if smooth else y, None, None)
+                    for x, (_, y) in zip(xs, curves, strict=True)
+                ]
+            )
+            continue
+        edges = np.linspace(*span, CURVE_POINTS + 1)
         grid = np.stack([binned_curve(x, y, edges) for x, (_, y) in zip(xs, curves, strict=True)])
         point, low, high = bootstrap(
             lambda counts, g=grid: curve_iqm(g, counts), [len(grid)], CURVE_REPS, rng
         )
-        panels.append(((edges[:-1] + edges[1:]) / 2, point, low, high))
+        panels.append([((edges[:-1] + edges[1:]) / 2, point, low, high)])
     return tuple(panels)
 
 
@@ -1236,20 +1308,30 @@ def plot_learning_curves(
     """Per algorithm: the tag against environment steps (and against the fraction of the run)."""
     n_panels = len(next(iter(panels_by_algorithm.values()))[0])
     figure, axes = new_figure(n_panels, 6.5 * n_panels - 1, 4.2)
+    smoothed = f", {SMOOTH_EPISODES}-episode mean" if tag == TRAIN_TAG else ""
     for algorithm, (panels, n_runs) in panels_by_algorithm.items():
-        if n_runs > 1:
-            shown = f"IQM of {n_runs} seeds"
-        else:
-            shown = f"1 seed, {SMOOTH_EPISODES}-episode mean" if tag == TRAIN_TAG else "1 seed"
-        for ax, panel in zip(axes, panels, strict=True):
-            draw_band(ax, *panel, colors[algorithm], f"{algorithm} ({shown})")
+        for ax, lines in zip(axes, panels, strict=True):
+            if n_runs == 1:
+                shown = f"1 seed{smoothed}"
+            elif len(lines) > 1:  # seeds that share no span
+                shown = f"{n_runs} seeds one by one{smoothed}: no step all reach"
+            else:
+                shown = f"IQM of {n_runs} seeds"
+            for i, line in enumerate(lines):
+                label = f"{algorithm} ({shown})" if i == 0 else "_nolegend_"
+                draw_band(ax, *line, colors[algorithm], label)
     xlabels = ["environment steps", "fraction of the run"][:n_panels]
     for ax, xlabel in zip(axes, xlabels, strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(tag)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="lower right")
-    banded = any(panels[0][2] is not None for panels, _ in panels_by_algorithm.values())
+    banded = any(
+        line[2] is not None
+        for panels, _ in panels_by_algorithm.values()
+        for lines in panels
+        for line in lines
+    )
     bands = " (bands: 95% bootstrap CI of the IQM)" if banded else ""
     figure.suptitle(f"{env_id}: learning curves{bands}")
     return save(figure, path)
@@ -1264,8 +1346,28 @@ def draw(job: tuple) -> Path:
     return plot(*args)
 
 
-def plot_jobs(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[tuple]:
-    """Every figure as (plot function, its arguments), drawn from arrays computed here."""
+def unshared_curve_note(env_id: str, algorithm: str, runs: Sequence[ScoredRun]) -> str:
+    """Why an algorithm's learning curve against steps shows its runs one by one: the run
+    that ends first and the one that starts last."""
+    ends = min(runs, key=lambda run: run.curve[0][-1])
+    starts = max(runs, key=lambda run: run.curve[0][0])
+    return (
+        f"{env_id} / {algorithm}: no environment step is logged by all {len(runs)} runs "
+        f"({ends.origin} ends at step {ends.curve[0][-1]}, {starts.origin} starts at step "
+        f"{starts.curve[0][0]}), so its learning curve against steps draws each run on its own "
+        "instead of their IQM"
+    )
+
+
+def plot_jobs(
+    stats: dict,
+    runs: Sequence[ScoredRun],
+    out_dir: Path,
+    seed: int,
+    notes: list[str] | None = None,
+) -> list[tuple]:
+    """Every figure as (plot function, its arguments), drawn from arrays computed here; a
+    learning curve whose runs share no steps adds a note saying so."""
     colors = algorithm_colors({run.algorithm for run in runs})
     jobs = []
     if stats["aggregate"]:
@@ -1287,10 +1389,13 @@ def plot_jobs(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) 
         fraction = len({run.curve[0][-1] for run in with_curves}) > 1  # runs differ in length
         panels = {}
         for algorithm in sorted({run.algorithm for run in with_curves}):
-            curves = [run.curve for run in with_curves if run.algorithm == algorithm]
+            members = [run for run in with_curves if run.algorithm == algorithm]
             rng = rng_for(seed, "curve", env_id, algorithm)
             smooth = with_curves[0].curve_tag == TRAIN_TAG
-            panels[algorithm] = (learning_curves(curves, rng, smooth, fraction), len(curves))
+            shown = learning_curves([run.curve for run in members], rng, smooth, fraction)
+            panels[algorithm] = (shown, len(members))
+            if len(shown[0]) > 1 and notes is not None:
+                notes.append(unshared_curve_note(env_id, algorithm, members))
         if panels:
             path = out_dir / f"learning_curves_{file_safe(env_id)}.png"
             tag = with_curves[0].curve_tag
@@ -1304,8 +1409,7 @@ def plot_jobs(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) 
     return jobs
 
 
-def write_plots(stats: dict, runs: Sequence[ScoredRun], out_dir: Path, seed: int) -> list[Path]:
-    jobs = plot_jobs(stats, runs, out_dir, seed)
+def write_plots(jobs: Sequence[tuple]) -> list[Path]:
     # Each figure costs about a tenth of a second of Agg drawing, and they are independent:
     # drawn on every core at once. fork: the children inherit the imports and the arrays
     # (macOS has no sched_getaffinity, Windows no fork: there the figures are drawn in turn).
@@ -1322,13 +1426,20 @@ def validate(args: Args) -> dict[str, tuple[float, float]]:
     """Check the flags; return the normalisation references."""
     if args.reps < 1:
         raise SystemExit(f"error: --reps must be at least 1, got {args.reps}")
-    if args.last_n < 1:
+    if args.last_n is not None and args.last_n < 1:
         raise SystemExit(f"error: --last-n must be at least 1, got {args.last_n}")
-    if args.seed < 0:
-        raise SystemExit(f"error: --seed must be non-negative, got {args.seed}")
+    if args.last_n is not None and args.score not in ("auto", "last-n"):
+        raise SystemExit(
+            f"error: --last-n {args.last_n} goes with --score last-n, not {args.score}"
+        )
+    if not 0 <= args.seed <= SEED_MAX:
+        raise SystemExit(
+            f"error: --seed must be non-negative and at most 2**32 - 1 (NumPy's range), "
+            f"got {args.seed}"
+        )
     for flag, value in (
         ("--tag", args.tag),
-        ("--env-id", args.env_id),
+        ("--env-id", args.env_id and task_id(args.env_id)),  # "envs:" names no env
         ("--algorithm", args.algorithm),
     ):
         if value is not None and not value.strip():
@@ -1342,15 +1453,36 @@ def validate(args: Args) -> dict[str, tuple[float, float]]:
     return parse_references(args.random_score, args.expert_score)
 
 
-def write_outputs(out_dir: Path, stats: dict, runs: Sequence[ScoredRun], plots: bool, seed: int):
-    """stats.json, scores.csv and the plots; an --out that refuses them is one error line."""
+def resolve_score(score: str, last_n: int | None) -> tuple[str, int]:
+    """--score and --last-n as used: --last-n given with --score auto means --score last-n."""
+    if last_n is None:
+        return score, LAST_N
+    return "last-n", last_n  # validate refused any other --score
+
+
+def write_outputs(
+    out_dir: Path,
+    stats: dict,
+    runs: Sequence[ScoredRun],
+    jobs: Sequence[tuple],
+    earlier: Sequence[Path] = (),
+) -> tuple[list[Path], list[Path]]:
+    """stats.json, scores.csv and the plots; then the earlier call's files (check_out's) that
+    this one did not write again are removed. Returns the plots and the removed files; an
+    --out that refuses them is one error line."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "stats.json").write_text(json.dumps(stats, indent=2) + "\n")
         write_scores_csv(runs, out_dir / "scores.csv")
-        return write_plots(stats, runs, out_dir, seed) if plots else []
+        plots = write_plots(jobs)
+        # Removed after this call's files are written, so a failed call leaves the last results.
+        written = {"stats.json", "scores.csv", *(path.name for path in plots)}
+        stale = [path for path in earlier if path.name not in written]
+        for path in stale:
+            path.unlink(missing_ok=True)
     except OSError as error:
         raise SystemExit(f"error: --out {out_dir}: cannot write there ({error.strerror})") from None
+    return plots, stale
 
 
 if __name__ == "__main__":
@@ -1359,12 +1491,13 @@ if __name__ == "__main__":
     pattern = args.pattern and compile_pattern(args.pattern, args.env_id, args.algorithm)
     folders, tables = split_inputs(args.inputs)
     out_dir = Path(args.out) if args.out else default_out(args.inputs)
-    check_out(out_dir)
+    earlier = check_out(out_dir, folders, tables)
+    score, last_n = resolve_score(args.score, args.last_n)
     runs, skipped, notes = [], [], []
     if folders:
         run_folders = find_runs(folders, out_dir, pattern, args.env_id, args.algorithm)
         runs, skipped, notes = collect_runs(
-            run_folders, args.tag, args.score, args.last_n, args.include_eval_runs
+            run_folders, args.tag, score, last_n, args.include_eval_runs
         )
     for table in tables:
         runs += read_score_table(table, args.env_id, args.algorithm)
@@ -1376,16 +1509,21 @@ if __name__ == "__main__":
     stats, analysis_notes = analyse(runs, references, args.reps, args.seed, args.tau)
     stats["skipped"] = skipped
     stats["notes"] = notes + duplicate_seed_notes(runs) + analysis_notes
+    # Before stats.json is written: a learning curve whose runs share no steps adds a note.
+    jobs = plot_jobs(stats, runs, out_dir, args.seed, stats["notes"]) if args.plots else []
     stats["settings"] = {
         "inputs": list(args.inputs),
         "tag": args.tag,
-        "score": args.score,
-        "last_n": args.last_n,
+        "score": score,
+        "last_n": last_n,
         "reps": args.reps,
         "seed": args.seed,
         "confidence": CONFIDENCE,
         "references": {env_id: {"random": r, "expert": e} for env_id, (r, e) in references.items()},
     }
-    plots = write_outputs(out_dir, stats, runs, args.plots, args.seed)
+    plots, removed = write_outputs(out_dir, stats, runs, jobs, earlier)
     print(report(stats, references, args.reps, args.seed))
     print(f"\nwrote {out_dir / 'stats.json'}, {out_dir / 'scores.csv'} and {len(plots)} plots")
+    if removed:
+        names = ", ".join(path.name for path in removed)
+        print(f"removed {len(removed)} files an earlier eval_stats call wrote there: {names}")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.stats
-from scripttools import assert_user_error, run_script
+from scripttools import assert_user_error, run_in_process, run_script
 from tensorboard.compat.proto import event_pb2, summary_pb2
 from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as tb_masked_crc
 from tensorboard.summary.writer.event_file_writer import EventFileWriter
@@ -732,11 +732,185 @@ def test_plots_with_one_run_per_algorithm(tmp_path, monkeypatch):
         ({"inputs": ()}, "give at least one runs folder"),
         ({"tau": (50.0, 10.0)}, "--tau expects LOW HIGH"),
         ({"tau": (0.0, float("nan"))}, "--tau expects LOW HIGH"),
+        ({"tau": (float("-inf"), 10.0)}, "--tau expects LOW HIGH, finite"),
+        ({"random_score": ("X-v0=inf",), "expert_score": ("X-v0=1",)}, "ENV=NUMBER"),
+        ({"seed": 2**32}, r"--seed must be non-negative and at most 2\*\*32 - 1"),
+        ({"last_n": 5, "score": "mean"}, "--last-n 5 goes with --score last-n, not mean"),
+        ({"env_id": "envs:"}, "--env-id must not be empty"),
     ],
 )
 def test_flag_validation(flags, message):
     with pytest.raises(SystemExit, match=message):
         es.validate(es.Args(**flags))
+
+
+def test_seed_range_edges_and_last_n_means_last_n():
+    for seed in (0, 2**32 - 1):  # NumPy's whole range is accepted and seeds the bootstrap
+        es.validate(es.Args(seed=seed))
+        assert es.rng_for(seed, "x").integers(10) in range(10)
+    assert es.resolve_score("auto", None) == ("auto", 100)  # --last-n not given
+    assert es.resolve_score("mean", None) == ("mean", 100)
+    assert es.resolve_score("auto", 5) == ("last-n", 5)  # --last-n 5 alone: --score last-n
+    assert es.resolve_score("last-n", 5) == ("last-n", 5)
+    es.validate(es.Args(last_n=5, score="last-n"))
+
+
+def cli_in_process(*args):
+    """The CLI in this process (no interpreter start-up): returncode, stdout, stderr."""
+    return run_in_process("eval_stats.py", *map(str, args), check=False)
+
+
+def test_cli_last_n_alone_scores_the_last_n_values(tmp_path):
+    writer = SummaryWriter(str(tmp_path / "runs" / "WindyGrid-v0__a2c__0__1"))
+    for episode in range(10):  # evaluation returns 1..10: auto scores their mean, 5.5
+        writer.add_scalar("eval/episodic_return", episode + 1.0, episode)
+    writer.close()
+    result = cli_in_process(tmp_path / "runs", "--last-n", 3, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((tmp_path / "runs" / "_stats" / "stats.json").read_text())
+    assert stats["settings"]["score"] == "last-n" and stats["settings"]["last_n"] == 3
+    assert group(stats, "WindyGrid-v0", "a2c")["metrics"]["mean"]["point"] == 9.0  # 8, 9, 10
+    result = cli_in_process(tmp_path / "runs", "--no-plots", "--reps", 10)
+    stats = json.loads((tmp_path / "runs" / "_stats" / "stats.json").read_text())
+    assert stats["settings"]["score"] == "auto" and stats["settings"]["last_n"] == 100
+    assert group(stats, "WindyGrid-v0", "a2c")["metrics"]["mean"]["point"] == 5.5
+    result = cli_in_process(tmp_path / "runs", "--last-n", 3, "--score", "max", "--no-plots")
+    assert_user_error(result, "--last-n 3 goes with --score last-n, not max")
+
+
+def test_a_module_prefix_names_the_same_task(tmp_path):
+    """gymnasium.make("envs:WindyGrid-v0") makes WindyGrid-v0: one env, one task, its
+    references, from folder names, --env-id, score tables and reference flags alike."""
+    write_run(tmp_path / "plain", "WindyGrid-v0", "a2c", 0, eval_returns=[60.0])
+    write_run(tmp_path / "prefixed", "envs:WindyGrid-v0", "a2c", 1, eval_returns=[70.0])
+    found = es.find_runs([str(tmp_path / "plain"), str(tmp_path / "prefixed")], tmp_path / "o")
+    assert identities(found) == [
+        ("WindyGrid-v0", "a2c", 0, False),
+        ("WindyGrid-v0", "a2c", 1, False),
+    ]
+    found = es.find_runs([str(tmp_path / "plain")], tmp_path / "o", env_id="envs:WindyGrid-v0")
+    assert identities(found) == [("WindyGrid-v0", "a2c", 0, False)]
+    table = tmp_path / "table.csv"
+    table.write_text("env_id,algorithm,seed,score\nmy.pkg.envs:WindyGrid-v0,ppo,0,50.0\n")
+    assert es.read_score_table(table, None, None)[0].env_id == "WindyGrid-v0"
+    refs = es.parse_references(["envs:New-v0=-5"], ["New-v0=5"])
+    assert refs["New-v0"] == (-5.0, 5.0) and "envs:New-v0" not in refs
+    assert es.task_id("ALE/Pong-v5") == "ALE/Pong-v5"  # a namespace is part of the id
+    result = cli_in_process(
+        tmp_path / "plain", "--env-id", "envs:WindyGrid-v0", "--no-plots", "--reps", 10
+    )
+    assert result.returncode == 0, result.stderr
+    assert "### WindyGrid-v0: raw score (random -94.58, expert 80.21)" in result.stdout
+    assert "no normalisation reference" not in result.stdout and "### aggregate" in result.stdout
+
+
+def write_curve_run(root, algorithm, seed, steps, value):
+    """A run that logs charts/expected_return = value at the given steps."""
+    writer = SummaryWriter(str(root / f"WindyGrid-v0__{algorithm}__{seed}__{seed}"))
+    for step in steps:
+        writer.add_scalar("charts/expected_return", value, step)
+    writer.close()
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_learning_curves_of_runs_of_different_lengths(tmp_path, monkeypatch):
+    """One run ends before another's first report (a2c --total-episodes 500 beside a full
+    run): each run is drawn on its own against steps, their IQM against the fraction of the
+    run, and a note says why; runs that overlap get their IQM over the steps all of them log."""
+    write_curve_run(tmp_path, "a2c", 0, range(1000, 5001, 1000), 1.0)  # ends at 5000
+    write_curve_run(tmp_path, "a2c", 1, range(6000, 30001, 6000), 3.0)  # starts at 6000
+    write_curve_run(tmp_path, "ppo", 0, range(0, 10001, 1000), 1.0)
+    write_curve_run(tmp_path, "ppo", 1, range(2000, 20001, 2000), 3.0)
+    found = es.find_runs([str(tmp_path)], tmp_path / "_stats")
+    runs, _, _ = es.collect_runs(found, tag="charts/expected_return")
+    stats, _ = es.analyse(runs, es.parse_references([], []), 200, 1)
+    figures, notes = {}, []
+    monkeypatch.setattr(es, "save", lambda figure, path: figures.setdefault(path.name, figure))
+    for job in es.plot_jobs(stats, runs, tmp_path, 1, notes):
+        es.draw(job)
+    (note,) = notes
+    assert note.startswith("WindyGrid-v0 / a2c: no environment step is logged by all 2 runs")
+    assert "a2c__0__0 ends at step 5000" in note and "a2c__1__1 starts at step 6000" in note
+    steps_ax, fraction_ax = figures["learning_curves_WindyGrid-v0.png"].axes
+    colors = es.algorithm_colors(["a2c", "ppo"])
+    a2c = [line for line in steps_ax.get_lines() if line.get_color() == colors["a2c"]]
+    assert [list(line.get_xdata()) for line in a2c] == [
+        list(range(1000, 5001, 1000)),
+        list(range(6000, 30001, 6000)),
+    ]
+    assert a2c[0].get_label() == "a2c (2 seeds one by one: no step all reach)"
+    # The overlapping runs: their IQM (here the mean, 2.0) only where both have reported.
+    (ppo,) = [line for line in steps_ax.get_lines() if line.get_color() == colors["ppo"]]
+    x = ppo.get_xdata()
+    assert 2000 < x[0] < x[-1] < 10000 and (ppo.get_ydata() == 2.0).all()
+    assert ppo.get_label() == "ppo (IQM of 2 seeds)"
+    iqms = fraction_ax.get_lines()  # one per algorithm: the runs share fractions
+    assert len(iqms) == 2 and all(np.isfinite(line.get_ydata()).all() for line in iqms)
+
+
+def test_binned_curve_carries_the_level_from_before_the_grid():
+    edges = np.array([2000.0, 2500.0, 3000.0, 3500.0])
+    x, y = np.array([0.0, 1000.0, 3000.0]), np.array([1.0, 5.0, 9.0])
+    np.testing.assert_array_equal(es.binned_curve(x, y, edges), [5.0, 5.0, 9.0])
+    assert es.shared_span([np.array([0, 10]), np.array([5, 20])]) == (5, 10)
+    assert es.shared_span([np.array([0, 10]), np.array([10, 20])]) is None
+
+
+def earlier_call(out_dir, *names):
+    """A folder as an earlier eval_stats call left it: its stats.json and its other files."""
+    out_dir.mkdir(parents=True)
+    (out_dir / "stats.json").write_text(json.dumps({"groups": [], "settings": {}}))
+    for name in names:
+        (out_dir / name).write_bytes(b"\x89PNG old")
+
+
+def test_out_holds_exactly_this_calls_results(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "CartPole-v1", "a2c", 0, eval_returns=[100.0])
+    out = tmp_path / "out"
+    old_plots = ["learning_curves_Old-v0.png", "interval_estimates_Old-v0.png"]
+    earlier_call(out, *old_plots, "performance_profile.png")
+    # Not eval_stats' outputs, though beside them: left alone.
+    (out / "notes.md").write_text("mine")
+    (out / "interval_estimates.png.bak").write_text("mine")
+    (out / "learning_curves_dir.png").mkdir()
+    result = cli_in_process(runs, "--out", out, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    assert sorted(path.name for path in out.iterdir()) == [
+        "interval_estimates.png.bak",
+        "learning_curves_dir.png",
+        "notes.md",
+        "scores.csv",
+        "stats.json",
+    ]
+    assert result.stdout.strip().splitlines()[-1] == (
+        "removed 3 files an earlier eval_stats call wrote there: interval_estimates_Old-v0.png, "
+        "learning_curves_Old-v0.png, performance_profile.png"
+    )
+    assert json.loads((out / "stats.json").read_text())["groups"][0]["env_id"] == "CartPole-v1"
+    result = cli_in_process(runs, "--out", out, "--no-plots", "--reps", 10)  # nothing stale now
+    assert result.returncode == 0 and "removed" not in result.stdout
+
+
+def test_out_that_is_not_an_eval_stats_folder_is_refused(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "CartPole-v1", "a2c", 0, eval_returns=[100.0])
+    mine = tmp_path / "mine"  # e.g. --out . where rliable's figures or another stats.json lie
+    mine.mkdir()
+    (mine / "performance_profile.png").write_bytes(b"mine")
+    (mine / "stats.json").write_text('{"mine": 1}')
+    table = tmp_path / "tables" / "scores.csv"
+    table.parent.mkdir()
+    table.write_text("env_id,algorithm,seed,score\nCartPole-v1,a2c,0,1.0\n")
+    for args, message in [
+        ([runs, "--out", mine], "performance_profile.png, stats.json, which eval_stats did not"),
+        ([runs, "--out", runs], "--out " + str(runs) + " is the folder searched for runs"),
+        ([table, "--out", table.parent], "would overwrite the score table"),
+    ]:
+        assert_user_error(cli_in_process(*args, "--no-plots", "--reps", 10), message)
+    assert sorted(path.name for path in mine.iterdir()) == ["performance_profile.png", "stats.json"]
+    assert (mine / "stats.json").read_text() == '{"mine": 1}'
+    assert table.read_text().endswith("CartPole-v1,a2c,0,1.0\n")
 
 
 def test_stable_baselines3_runs_score_their_final_evaluation(tmp_path):
