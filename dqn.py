@@ -4,16 +4,18 @@ A network Q(s, .) regresses on the target r + gamma * max_a' Q_target(s', a'), w
 r alone past a terminal state. Two tricks keep it stable: transitions go into a replay buffer
 and are learned from in random minibatches, and the target comes from a copy of the network
 that follows it only every `target_network_frequency` steps (or slowly, by Polyak averaging
-with `tau`). Epsilon decays linearly over environment steps from `start_e` to `end_e`.
-Discrete observations are one-hot encoded, Box observations used as float vectors; actions
-must be Discrete. Where the env exposes its transition model `P`, the greedy policy's exact
-expected return is computed beside the optimum.
+with `tau`). Epsilon decays linearly with the run's progress from `start_e` to `end_e`, at
+every step. Discrete observations are one-hot encoded, Box observations used as float vectors;
+actions must be Discrete. Where the env exposes its transition model `P`, the greedy policy's
+exact expected return is computed beside the optimum.
 """
 
-import io
 import math
 import os
 import random
+import re
+import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -25,9 +27,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from matplotlib.figure import Figure
-from PIL import Image
-from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -39,6 +38,10 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, use CUDA when it is available"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "single-file-rl"
@@ -49,14 +52,12 @@ class Args:
     """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
     video_episodes: int = 3
     """how many greedy episodes to record with --capture-video"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, use CUDA when it is available"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (Discrete actions; Discrete or Box observations)"""
-    total_timesteps: int = 30_000
-    """total environment steps of training"""
+    total_episodes: int | None = None
+    """training episodes (the run ends with whichever budget runs out first)"""
+    total_timesteps: int | None = 30_000
+    """training environment steps (the run ends with whichever budget runs out first)"""
     learning_rate: float = 5e-4
     """the learning rate of the Adam optimizer"""
     buffer_size: int = 30_000
@@ -74,7 +75,7 @@ class Args:
     end_e: float = 0.05
     """the epsilon that exploration decays towards"""
     exploration_fraction: float = 0.5
-    """the fraction of `total_timesteps` it takes from start_e to go end_e"""
+    """the fraction of the run it takes from start_e to go end_e"""
     learning_starts: int = 1000
     """timestep to start learning"""
     train_frequency: int = 2
@@ -109,50 +110,52 @@ class Args:
 
 
 def check_args(args: Args) -> None:
-    # nan passes every range check below (each comparison is False), so refuse it first
-    not_finite = [
-        f"--{name.replace('_', '-')} must be a finite number"
-        for name, value in vars(args).items()
+    """One line for every flag value that would fail later, or fail silently."""
+    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
+    problems = [
+        f"{flag} must be a finite number"
+        for flag, value in flags.items()
         if isinstance(value, float) and not math.isfinite(value)
     ]
-    if not_finite:
-        raise SystemExit("error: " + "; ".join(not_finite))
-    problems = [
-        message
-        for bad, message in [
-            (args.seed < 0, "--seed must be >= 0"),
-            (args.total_timesteps < 1, "--total-timesteps must be at least 1"),
-            (args.learning_rate <= 0, "--learning-rate must be > 0"),
-            (args.buffer_size < 1, "--buffer-size must be at least 1"),
-            (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
-            (not 0 < args.tau <= 1, "--tau must be in (0, 1]"),
-            (args.target_network_frequency < 1, "--target-network-frequency must be at least 1"),
-            (args.batch_size < 1, "--batch-size must be at least 1"),
-            (not 0 <= args.end_e <= args.start_e <= 1, "need 0 <= --end-e <= --start-e <= 1"),
-            (not 0 < args.exploration_fraction <= 1, "--exploration-fraction must be in (0, 1]"),
-            (args.learning_starts < 0, "--learning-starts must be >= 0"),
-            (args.train_frequency < 1, "--train-frequency must be at least 1"),
-            (args.gradient_steps < 1, "--gradient-steps must be at least 1"),
-            (
-                not args.hidden_sizes or min(args.hidden_sizes) < 1,
-                "--hidden-sizes needs at least one layer, each of at least 1 unit",
-            ),
-            (args.max_grad_norm <= 0, "--max-grad-norm must be > 0"),
-            (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
-            (args.video_episodes < 1, "--video-episodes must be at least 1"),
-            (args.eval_interval < 0, "--eval-interval must be >= 0"),
-            (args.interval_eval_episodes < 1, "--interval-eval-episodes must be at least 1"),
-            (
-                args.max_episode_steps is not None and args.max_episode_steps < 1,
-                "--max-episode-steps must be at least 1",
-            ),
-            (
-                args.load_model is not None and not os.path.isfile(str(args.load_model)),
-                f"--load-model: no such file {args.load_model}",
-            ),
+    if not problems:  # nan passes every range check below (each comparison is False)
+        counts_from_zero = (
+            "--seed",
+            "--eval-interval",
+            "--learning-starts",
+        )  # every other int flag counts from 1
+        problems = [
+            f"{flag} must be at least 1"
+            for flag, value in flags.items()
+            if type(value) is int and value < 1 and flag not in counts_from_zero
         ]
-        if bad
-    ]
+        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+        checks = {
+            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+                not plain_name or "__" in args.exp_name
+            ),
+            "set --total-episodes or --total-timesteps": not (
+                args.total_episodes or args.total_timesteps
+            ),
+            "--eval-interval must be >= 0": args.eval_interval < 0,
+            "--learning-rate must be > 0": args.learning_rate <= 0,
+            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+            "--tau must be in (0, 1]": not 0 < args.tau <= 1,
+            "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
+            "--exploration-fraction must be in (0, 1]": not 0 < args.exploration_fraction <= 1,
+            f"--learning-starts {args.learning_starts} is not below --total-timesteps "
+            f"{args.total_timesteps}: the run would never train": (
+                args.learning_starts >= (args.total_timesteps or math.inf)
+            ),
+            "--hidden-sizes needs at least one layer, each of at least 1 unit": (
+                not args.hidden_sizes or min(args.hidden_sizes) < 1
+            ),
+            "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
+            f"--load-model: no such file {args.load_model}": (
+                args.load_model is not None and not os.path.isfile(args.load_model)
+            ),
+        }
+        problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
@@ -194,32 +197,17 @@ class QNetwork(nn.Module):
         return self.network(self.encode(obs))
 
 
-def load_q_network(q_network: QNetwork, path: str, device: torch.device) -> None:
-    """Load a state_dict saved by `--save-model` into `q_network`; any other file is one line."""
-    try:
-        # weights_only: unpickling arbitrary objects could run arbitrary code
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, KeyError, ...
-        raise SystemExit(
-            f"error: cannot load {path}: not a state dict saved with --save-model "
-            f"({type(error).__name__})"
-        ) from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise SystemExit(
-            f"error: cannot load {path}: it holds a {type(state).__name__}, not a state dict "
-            f"saved with --save-model"
-        )
-    expected = q_network.state_dict()
-    for name in [*expected, *state]:
-        if name not in state or name not in expected:
-            where = "is missing from the file" if name not in state else "is not in this QNetwork"
-            raise SystemExit(f"error: cannot load {path}: weight {name} {where}")
-        if state[name].shape != expected[name].shape:
-            raise SystemExit(
-                f"error: cannot load {path}: weight {name} has shape {tuple(state[name].shape)} "
-                f"in the file and {tuple(expected[name].shape)} in this QNetwork"
-            )
-    q_network.load_state_dict(state)
+def budget_spent(episodes: int, steps: int, args: Args) -> float:
+    """The fraction of the run done, in whichever budget (episodes or steps) ends it first."""
+    return max(
+        episodes / (args.total_episodes or math.inf), steps / (args.total_timesteps or math.inf)
+    )
+
+
+def logs_episode(episode: int) -> bool:
+    """Whether to log the `episode`-th episode: each up to 10,000, then every 10th up to 100,000,
+    every 100th up to a million, ...: 9,000 points a decade, so a long run's log stays small."""
+    return episode % 10 ** max(0, len(str(episode)) - 4) == 0
 
 
 def sampling_rng(seed: int) -> np.random.Generator:
@@ -263,9 +251,11 @@ class ReplayBuffer:
         }
 
 
-def epsilon_at(step: int, args: Args) -> float:
-    duration = args.exploration_fraction * args.total_timesteps
-    return max(args.end_e, args.start_e + (args.end_e - args.start_e) * step / duration)
+def epsilon_at(progress: float, args: Args) -> float:
+    return max(
+        args.end_e,
+        args.start_e + (args.end_e - args.start_e) * progress / args.exploration_fraction,
+    )
 
 
 def td_target(rewards, next_values, terminations, gamma: float) -> torch.Tensor:
@@ -300,6 +290,40 @@ def update_target(target_network: QNetwork, q_network: QNetwork, tau: float) -> 
             target.mul_(1.0 - tau).add_(online, alpha=tau)
 
 
+def run_episode(
+    env: gym.Env, q_network, target_network, optimizer, buffer, rng, episode, global_step, args
+):
+    """One training episode, cut where the step budget ends: epsilon-greedy steps into the
+    replay buffer, each followed by the updates due. Returns the episode's return, length and
+    the last update's TD loss and mean Q(s, a) (None before learning starts)."""
+    num_actions, device = env.action_space.n, next(q_network.parameters()).device
+    last_step = args.total_timesteps or math.inf
+    obs, _ = env.reset()  # one env, reset here: no vector-env autoreset step enters the buffer
+    episode_return, length, losses, done = 0.0, 0, None, False
+    while not done and global_step < last_step:
+        global_step += 1
+        epsilon = epsilon_at(budget_spent(episode, global_step, args), args)
+        if random.random() < epsilon:
+            action = random.randrange(num_actions)
+        else:
+            action = greedy_action(q_network, obs, device)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, terminated)
+        if global_step > args.learning_starts:
+            if global_step % args.train_frequency == 0:
+                # all of this training's minibatches in one draw, moved to torch at once
+                sampled = buffer.sample(rng, args.gradient_steps, args.batch_size)
+                sampled = {k: torch.as_tensor(v, device=device) for k, v in sampled.items()}
+                for i in range(args.gradient_steps):
+                    batch = {k: v[i] for k, v in sampled.items()}
+                    losses = dqn_update(q_network, target_network, optimizer, batch, args)
+            if global_step % args.target_network_frequency == 0:
+                update_target(target_network, q_network, args.tau)
+        episode_return, length = episode_return + reward, length + 1
+        obs, done = next_obs, terminated or truncated
+    return episode_return, length, losses
+
+
 def greedy_action(q_network: QNetwork, obs, device: torch.device) -> int:
     with torch.inference_mode():
         return int(q_network(torch.as_tensor(obs, device=device)[None]).argmax())
@@ -311,102 +335,6 @@ def q_table_of(q_network: QNetwork, num_states: int, device: torch.device) -> np
         return q_network(torch.arange(num_states, device=device)).cpu().numpy()
 
 
-def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
-    """Expected undiscounted return from the start distribution within `horizon` steps.
-
-    `policy[s, a]` holds action probabilities; None gives the optimum. Computed by backward
-    induction on the env's transition model `P`, so it carries no sampling noise.
-    """
-    model = env.unwrapped.P
-    num_states, num_actions = len(model), len(model[0])
-    expected_reward = np.zeros((num_states, num_actions))
-    continuation = np.zeros((num_states, num_actions, num_states))  # P(s' | s, a), s' not terminal
-    for s, actions in model.items():
-        for a, outcomes in actions.items():
-            for prob, next_state, reward, terminated in outcomes:
-                expected_reward[s, a] += prob * reward
-                if not terminated:
-                    continuation[s, a, next_state] += prob
-    values = np.zeros(num_states)
-    for _ in range(horizon):
-        q_values = expected_reward + continuation @ values
-        values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(axis=1)
-    return float(env.unwrapped.initial_state_distrib @ values)
-
-
-def evaluate(env: gym.Env, q_network: QNetwork, episodes: int, seed: int, device: torch.device):
-    """Run the greedy policy; return episodic returns, lengths and successes (None if unknown)."""
-    returns, lengths, successes = [], [], []
-    for episode in range(episodes):
-        obs, info = env.reset(seed=seed if episode == 0 else None)
-        episode_return, length, done = 0.0, 0, False
-        while not done:
-            action = greedy_action(q_network, obs, device)
-            obs, reward, terminated, truncated, info = env.step(action)
-            episode_return, length, done = (
-                episode_return + reward,
-                length + 1,
-                terminated or truncated,
-            )
-        returns.append(episode_return)
-        lengths.append(length)
-        successes.append(info.get("is_success"))
-    has_success = all(s is not None for s in successes)
-    return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
-
-
-def check_can_record(env: gym.Env) -> None:
-    """Before any training: stop with one line where no video could be recorded."""
-    try:
-        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
-
-        env.reset()
-        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
-    except (ImportError, gym.error.DependencyNotInstalled) as error:
-        raise SystemExit(f"error: --capture-video: {error}") from None
-
-
-def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
-    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
-
-    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
-    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
-    changes no logged number.
-    """
-    env = gym.wrappers.RecordVideo(
-        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
-    )
-    videos = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
-        frames, done = [env.render()], False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(act(obs))
-            frames.append(env.render())
-            done = terminated or truncated
-        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
-    env.close()
-    return videos
-
-
-def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
-    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
-
-    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
-    """
-    # a fast palette per frame: PIL's default adaptive one takes twice as long
-    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
-    gif = io.BytesIO()
-    images[0].save(
-        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
-    )
-    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
-                          encoded_image_string=gif.getvalue())  # fmt: skip
-    writer._get_file_writer().add_summary(
-        Summary(value=[Summary.Value(tag=tag, image=image)]), step
-    )
-
-
 def visited_states(buffer: ReplayBuffer, num_states: int) -> np.ndarray:
     """The states the agent acted from, as far as the replay buffer still holds them.
 
@@ -415,26 +343,8 @@ def visited_states(buffer: ReplayBuffer, num_states: int) -> np.ndarray:
     return np.bincount(buffer.obs[: buffer.size], minlength=num_states) > 0
 
 
-def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray, visited: np.ndarray) -> Figure:
-    """V(s) = max_a Q(s, a) as a heatmap, the greedy action in every visited open cell."""
-    blank = (grid.terminal | ~visited).reshape(grid.size, grid.size)
-    values = np.ma.masked_array(q_table.max(axis=1).reshape(blank.shape), mask=blank)
-    fig = Figure(figsize=(6, 5.2))
-    ax = fig.subplots()
-    image = ax.imshow(values, cmap="viridis")  # terminal and unvisited cells have no value
-    fig.colorbar(image, ax=ax, label="V(s) = max_a Q(s, a)")
-    for s, action in enumerate(q_table.argmax(axis=1)):
-        mark = "G" if s == grid.goal_state else "#" if s in grid.lava_states else "↑↓←→"[action]
-        mark = mark if visited[s] or grid.terminal[s] else "?"
-        colour = "white" if visited[s] and not grid.terminal[s] else "black"
-        ax.text(s % grid.size, s // grid.size, mark, ha="center", va="center", color=colour)
-    ax.set_title("Greedy policy and state values (?: never visited)")
-    ax.set_xticks(range(grid.size))
-    ax.set_yticks(range(grid.size))
-    return fig
-
-
 if __name__ == "__main__":
+    # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
     check_args(args)
     if args.track:
@@ -448,31 +358,43 @@ if __name__ == "__main__":
     eval_env = make_env(args.env_id, args.max_episode_steps)
     if args.capture_video:
         video_env = make_env(args.env_id, args.max_episode_steps, render_mode="rgb_array")
-        check_can_record(video_env)
+        envs.check_can_record(video_env)
     obs_space, num_actions = env.observation_space, env.action_space.n
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)  # before the network: its initial weights are drawn from it
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    env.reset(seed=args.seed)
+    env.action_space.seed(args.seed)
     rng = sampling_rng(args.seed)
     q_network = QNetwork(obs_space, num_actions, args.hidden_sizes).to(device)
     if args.load_model is not None:
-        load_q_network(q_network, args.load_model, device)
-    has_model = hasattr(env.unwrapped, "P") and isinstance(obs_space, gym.spaces.Discrete)
-    if has_model:
-        horizon = env.spec.max_episode_steps
-        optimum = exact_expected_return(env, horizon)
-    env.reset(seed=args.seed)
-    env.action_space.seed(args.seed)
+        try:  # weights_only: unpickling arbitrary objects could run arbitrary code
+            state = torch.load(args.load_model, map_location=device, weights_only=True)
+            q_network.load_state_dict(state)  # strict: every weight of this network, its shape
+        except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
+            detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
+            reason = (
+                detail[1].strip()
+                if isinstance(error, RuntimeError) and len(detail) > 1
+                else f"not a state dict saved with --save-model ({type(error).__name__})"
+            )
+            raise SystemExit(f"error: cannot load {args.load_model}: {reason}") from None
+        if not all(weight.isfinite().all() for weight in state.values()):
+            raise SystemExit(
+                f"error: cannot load {args.load_model}: it holds NaN or infinite weights"
+            )
+    ruler = envs.exact_ruler(env)  # None where the env exposes no transition model
 
-    unix_time = int(time.time())
+    def act(obs):  # the greedy policy, for the evaluations and the videos
+        return greedy_action(q_network, obs, device)
+
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
-    suffix = "-eval" if args.load_model is not None else ""
-    while True:  # never reuse another run's folder
-        run_dir = os.path.join(
-            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
-        )
+    suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
+    while True:  # never reuse another run's folder: if this second's is taken, the next one
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
+        run_dir = os.path.join(args.runs_dir, run_name)
         try:
             os.makedirs(run_dir)
             break
@@ -481,12 +403,14 @@ if __name__ == "__main__":
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     if args.track:
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
-            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
             config=vars(args),
-            name=os.path.basename(run_dir),
+            name=run_name,
             dir=run_dir,
             save_code=True,
         )
@@ -495,158 +419,138 @@ if __name__ == "__main__":
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
+    # TensorBoard's add_scalar takes about 50 us, as long as dozens of steps here, so scalars
+    # wait in a list, written at each progress report and at least every 5 s of training.
+    scalars = deque()  # (tag, value, step)
 
-    # The target network: a lagging copy of the Q-network that the TD targets are read from,
-    # so a gradient step does not move its own target.
-    target_network = QNetwork(obs_space, num_actions, args.hidden_sizes).to(device)
-    target_network.load_state_dict(q_network.state_dict())
-    # fused: one kernel for all parameters rather than one per tensor
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
-    buffer = ReplayBuffer(args.buffer_size, obs_space)
-    global_step, train_seconds, regret = 0, 0.0, 0.0
-    if args.load_model is None:
-        # TensorBoard's pure-Python writer costs about 25 us a scalar, so scalars are buffered
-        # and written outside the timed loop: at each progress report, and at least every few
-        # seconds, so that a killed run keeps all but its last seconds.
-        pending_logs, pending_losses, recent_returns = [], [], deque(maxlen=100)
-        report_every = max(1, args.total_timesteps // 10)
-        obs, _ = env.reset()
-        current_return, current_length = 0.0, 0
-        started = time.perf_counter()
-        for global_step in range(1, args.total_timesteps + 1):
-            epsilon = epsilon_at(global_step, args)
-            if random.random() < epsilon:
-                action = random.randrange(num_actions)
-            else:
-                action = greedy_action(q_network, obs, device)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            buffer.add(obs, action, reward, next_obs, terminated)
-            current_return, current_length = current_return + reward, current_length + 1
-            obs = next_obs
-            if terminated or truncated:
-                pending_logs.append((global_step, current_return, current_length, epsilon))
-                recent_returns.append(current_return)
-                # one env, reset here: no vector-env autoreset step ever enters the buffer
-                obs, _ = env.reset()
-                current_return, current_length = 0.0, 0
+    def write_scalars():
+        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
+            writer.add_scalar(*scalars.popleft())
+        writer.flush()
 
-            if global_step > args.learning_starts:
-                if global_step % args.train_frequency == 0:
-                    # all of this training's minibatches in one draw, moved to torch at once
-                    sampled = buffer.sample(rng, args.gradient_steps, args.batch_size)
-                    sampled = {k: torch.as_tensor(v, device=device) for k, v in sampled.items()}
-                    for i in range(args.gradient_steps):
-                        batch = {k: v[i] for k, v in sampled.items()}
-                        td_loss, q_values = dqn_update(
-                            q_network, target_network, optimizer, batch, args
-                        )
-                    # a point every 100 steps (the one training inside each 100-step window),
-                    # or at every training when they are further apart
-                    if global_step % max(100, args.train_frequency) < args.train_frequency:
-                        pending_losses.append((global_step, td_loss, q_values))
-                if global_step % args.target_network_frequency == 0:
-                    update_target(target_network, q_network, args.tau)
+    episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        # Training: the loop over episodes; each step's update is in run_episode.
+        # The target network: a lagging copy of the Q-network that the TD targets are read from,
+        # so a gradient step does not move its own target.
+        target_network = QNetwork(obs_space, num_actions, args.hidden_sizes).to(device)
+        target_network.load_state_dict(q_network.state_dict())
+        # fused: one kernel for all parameters rather than one per tensor
+        optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
+        buffer = ReplayBuffer(args.buffer_size, obs_space)
+        recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
+        progress, reported_progress, evaluations = 0.0, 0.0, 0
+        started = last_print = time.perf_counter()
+        while args.load_model is None and progress < 1:
+            episode_return, length, losses = run_episode(
+                env, q_network, target_network, optimizer, buffer, rng, episode, global_step, args
+            )
+            # for the logs: the epsilon of the episode's last step (it decays at every step)
+            epsilon = epsilon_at(budget_spent(episode, global_step + length, args), args)
+            episode, global_step = episode + 1, global_step + length
+            recent_returns.append(episode_return)
+            if ruler:  # what the episodes so far fell short of the optimum
+                regret += ruler.optimum - episode_return
+            if logs_episode(episode):  # each episode at the step at which it ended
+                scalars.append(("charts/episodic_return", episode_return, global_step))
+                scalars.append(("charts/episodic_length", length, global_step))
+                scalars.append(("charts/epsilon", epsilon, global_step))
+                if losses is not None:
+                    scalars.append(("losses/td_loss", losses[0].item(), global_step))
+                    scalars.append(("losses/q_values", losses[1].item(), global_step))
+                if ruler:
+                    scalars.append(("charts/regret", regret, global_step))
 
-            report = global_step % report_every == 0 or global_step == args.total_timesteps
-            is_eval_step = args.eval_interval > 0 and global_step % args.eval_interval == 0
-            if report or is_eval_step or time.perf_counter() - started >= 5.0:
+            progress = budget_spent(episode, global_step, args)
+            report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
+            evaluate_now = args.eval_interval and global_step // args.eval_interval > evaluations
+            if report or evaluate_now or time.perf_counter() - started >= 5.0:
                 train_seconds += time.perf_counter() - started
-                for step, episode_return, length, epsilon in pending_logs:
-                    writer.add_scalar("charts/episodic_return", episode_return, step)
-                    writer.add_scalar("charts/episodic_length", length, step)
-                    writer.add_scalar("charts/epsilon", epsilon, step)
-                    if has_model:  # what the episodes so far fell short of the optimum
-                        regret += optimum - episode_return
-                        writer.add_scalar("charts/regret", regret, step)
-                for step, td_loss, q_values in pending_losses:
-                    writer.add_scalar("losses/td_loss", td_loss.item(), step)
-                    writer.add_scalar("losses/q_values", q_values.item(), step)
-                writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
-                if has_model and (report or is_eval_step):  # a learning curve free of noise
-                    q_table = q_table_of(q_network, obs_space.n, device)
-                    greedy_table = np.eye(num_actions)[q_table.argmax(axis=1)]
-                    expected_return = exact_expected_return(env, horizon, greedy_table)
-                    writer.add_scalar("charts/expected_return", expected_return, global_step)
-                if is_eval_step:
-                    greedy_returns, _, _ = evaluate(
-                        eval_env, q_network, args.interval_eval_episodes, args.seed + 10_000, device
+                sps = int(global_step / train_seconds)
+                scalars.append(("charts/SPS", sps, global_step))
+                if ruler and (report or evaluate_now):  # a learning curve free of evaluation noise
+                    greedy = q_table_of(q_network, obs_space.n, device).argmax(axis=1)
+                    scalars.append(
+                        ("charts/expected_return", ruler.expected_return(greedy), global_step)
                     )
-                    writer.add_scalar("charts/greedy_return", greedy_returns.mean(), global_step)
-                    writer.add_scalar("charts/train_seconds", train_seconds, global_step)
-                if report:
+                if evaluate_now:
+                    evaluations = global_step // args.eval_interval
+                    greedy = envs.evaluate(
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
+                    )
+                    scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    scalars.append(("charts/train_seconds", train_seconds, global_step))
+                if report or time.perf_counter() - last_print >= 30.0:
+                    reported_progress, last_print = progress, time.perf_counter()
                     print(
-                        f"global_step={global_step}/{args.total_timesteps} "
-                        f"mean_return={np.mean(recent_returns or [np.nan]):.2f} "
-                        f"epsilon={epsilon_at(global_step, args):.3f} "
-                        f"SPS={int(global_step / train_seconds)}"
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"epsilon={epsilon:.3f} SPS={sps}"
                     )
-                pending_logs.clear()
-                pending_losses.clear()
-                writer.flush()  # the writer's thread would otherwise compete with the timed loop
+                write_scalars()
                 started = time.perf_counter()
-    returns, lengths, successes = evaluate(
-        eval_env, q_network, args.eval_episodes, args.seed + 10_000, device
-    )
-    for episode, episode_return in enumerate(returns):
-        writer.add_scalar("eval/episodic_return", episode_return, episode)
-    summary = {"eval_mean_return": float(np.mean(returns))}
-    if successes is not None:
-        summary["eval_success_rate"] = float(np.mean(successes))
-        writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
-    if isinstance(obs_space, gym.spaces.Discrete):
-        q_table = q_table_of(q_network, obs_space.n, device)
-    if has_model:
-        greedy_table = np.eye(num_actions)[q_table.argmax(axis=1)]
-        summary["eval_expected_return"] = exact_expected_return(env, horizon, greedy_table)
-        writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
-        writer.add_scalar("eval/optimal_return", optimum, global_step)
+
+        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
+        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        for episode, episode_return in enumerate(evaluation["returns"]):
+            scalars.append(("eval/episodic_return", episode_return, episode))
+        summary = {"eval_mean_return": evaluation["mean_return"]}
+        if evaluation["success_rate"] is not None:
+            summary["eval_success_rate"] = evaluation["success_rate"]
+            scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        if isinstance(obs_space, gym.spaces.Discrete):
+            q_table = q_table_of(q_network, obs_space.n, device)
+        if ruler:
+            summary["eval_expected_return"] = ruler.expected_return(q_table.argmax(axis=1))
+            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{summary['eval_expected_return']:.3f}, optimum {ruler.optimum:.3f}"
+            )
         print(
-            f"exact expected return over {horizon} steps: greedy policy "
-            f"{summary['eval_expected_return']:.3f}, optimum {optimum:.3f}"
+            f"greedy evaluation, {args.eval_episodes} episodes: mean return "
+            f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
+            f"mean length {evaluation['mean_length']:.1f}"
         )
-    print(
-        f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
-        f"(std {np.std(returns):.3f}), mean length {np.mean(lengths):.1f}"
-    )
+        write_scalars()
 
-    if isinstance(env.unwrapped, envs.WindyGrid):
-        grid = env.unwrapped
-        # A saved network carries no record of the states it was trained on.
-        visited = visited_states(buffer, grid.size**2) | (args.load_model is not None)
-        arrows = {
-            s: envs.ARROWS[a] if visited[s] else "?" for s, a in enumerate(q_table.argmax(axis=1))
-        }
-        for s in [grid.goal_state, *grid.lava_states]:
-            del arrows[s]
-        print("greedy policy (?: never visited):\n" + envs.grid_text(grid, arrows))
-        figure = value_heatmap(grid, q_table, visited)
-        figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
-        writer.add_figure("eval/value_heatmap", figure, global_step)
-    if args.capture_video:
-        videos = record_videos(
-            video_env, lambda obs: greedy_action(q_network, obs, device),
-            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
-        )  # fmt: skip
-        fps = video_env.metadata.get("render_fps", 30)
-        for episode, (_, frames) in enumerate(videos):
-            add_video(writer, "eval/video", frames, episode, fps)
-        if args.track:
-            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
-        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
-    if args.save_model:
-        torch.save(q_network.state_dict(), os.path.join(run_dir, "q_network.pt"))
-        print(f"model saved to {os.path.join(run_dir, 'q_network.pt')}")
+        if isinstance(env.unwrapped, envs.WindyGrid):
+            grid = env.unwrapped
+            # A saved network carries no record of the states it was trained on.
+            visited = visited_states(buffer, grid.size**2) | (args.load_model is not None)
+            print("greedy policy (?: never visited):")
+            print(envs.policy_text(grid, q_table.argmax(axis=1), visited))
+            figure = envs.value_heatmap(grid, q_table.max(axis=1), q_table.argmax(axis=1), visited)
+            figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
+            writer.add_figure("eval/value_heatmap", figure, global_step)
+        if args.capture_video:
+            video_dir = os.path.join(run_dir, "videos")
+            paths = envs.record_episodes(
+                video_env, act, video_dir, args.video_episodes, args.seed + 10_000, writer
+            )
+            if args.track:
+                wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
+            print(f"{len(paths)} videos in {video_dir}")
+        if args.save_model:
+            torch.save(q_network.state_dict(), os.path.join(run_dir, "q_network.pt"))
+            print(f"model saved to {os.path.join(run_dir, 'q_network.pt')}")
 
+    except KeyboardInterrupt:
+        write_scalars()
+        print(
+            f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
     env.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
-    print(
-        "summary "
-        + " ".join(
-            f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
-        )
-        + f" run_dir={run_dir}"
-    )
+    pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+    print("summary", *pairs, f"run_dir={run_dir}")

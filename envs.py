@@ -1,4 +1,4 @@
-"""WindyGrid, the project's built-in MDP, and the one helper the scripts share to make envs.
+"""WindyGrid, the project's built-in MDP, and what the scripts need of any environment.
 
 WindyGrid is a 10x10 gridworld: start top-left, goal bottom-right, a strip of lava in row 1.
 Each step costs -1, the goal pays +100 and lava -50, both ending the episode. With probability
@@ -7,11 +7,20 @@ Each step costs -1, the goal pays +100 and lava -50, both ending the episode. Wi
 Importing this module registers `WindyGrid-v0` (200-step `TimeLimit`, and a NumPy vector env
 for `gymnasium.make_vec`); `gymnasium.make("envs:WindyGrid-v0")` imports it first, which works
 from any program that has this folder on `sys.path`.
+
+Beside it, what belongs to an environment rather than to an algorithm: `make` (one error line
+for a bad id), `ExactRuler` (the exact expected return of a policy on an env that exposes its
+transition model `P`, beside the optimum), `evaluate` (sampled episodes of a policy) and
+`record_episodes` (videos of them).
+`python envs.py` prints the grid and its exact values.
 """
 
 from __future__ import annotations
 
 import bisect
+import io
+import os
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -179,6 +188,35 @@ def grid_text(grid: WindyGrid, marks: dict[int, str]) -> str:
     return "\n".join(" ".join(row) for row in rows)
 
 
+def policy_text(grid: WindyGrid, actions: np.ndarray, visited: np.ndarray) -> str:
+    """The grid with each open cell's action as an arrow, `?` where the agent never acted."""
+    marks = {s: ARROWS[a] if visited[s] else "?" for s, a in enumerate(actions)}
+    for s in [grid.goal_state, *grid.lava_states]:
+        del marks[s]
+    return grid_text(grid, marks)
+
+
+def value_heatmap(grid: WindyGrid, values: np.ndarray, actions: np.ndarray, visited: np.ndarray):
+    """A matplotlib figure of V(s) over the grid, the action in every visited open cell."""
+    from matplotlib.figure import Figure  # imported here: envs alone needs no matplotlib
+
+    blank = (grid.terminal | ~visited).reshape(grid.size, grid.size)
+    fig = Figure(figsize=(6, 5.2))
+    ax = fig.subplots()
+    # terminal and unvisited cells have no value
+    image = ax.imshow(np.ma.masked_array(values.reshape(blank.shape), mask=blank), cmap="viridis")
+    fig.colorbar(image, ax=ax, label="V(s) = max_a Q(s, a)")
+    for s, action in enumerate(actions):
+        mark = "G" if s == grid.goal_state else "#" if s in grid.lava_states else "↑↓←→"[action]
+        mark = mark if visited[s] or grid.terminal[s] else "?"
+        colour = "white" if visited[s] and not grid.terminal[s] else "black"
+        ax.text(s % grid.size, s // grid.size, mark, ha="center", va="center", color=colour)
+    ax.set_title("Greedy policy and state values (?: never visited)")
+    ax.set_xticks(range(grid.size))
+    ax.set_yticks(range(grid.size))
+    return fig
+
+
 class WindyGridVectorEnv(VectorEnv):
     """`num_envs` WindyGrids stepped at once in NumPy, with the single env's dynamics.
 
@@ -250,9 +288,15 @@ class WindyGridVectorEnv(VectorEnv):
 def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | VectorEnv:
     """`gymnasium.make` (or `make_vec` with `num_envs`), with a one-line error for a bad id."""
     try:
-        if num_envs is None:
-            return gym.make(env_id, **kwargs)
-        return gym.make_vec(env_id, num_envs=num_envs, **kwargs)
+        # A warning on the way to an error (Taxi-v3 "is out of date") would only bury the
+        # error line: the warnings are held back, and shown only if the env is made.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            env = (
+                gym.make(env_id, **kwargs)
+                if num_envs is None
+                else gym.make_vec(env_id, num_envs=num_envs, **kwargs)
+            )
     except gym.error.Error as error:
         raise SystemExit(f"error: cannot make environment {env_id!r}: {error}") from None
     except ModuleNotFoundError as error:  # an optional dependency of that env (jax, box2d, ...)
@@ -260,6 +304,146 @@ def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | Vector
             f"error: cannot make environment {env_id!r}: it needs the Python package "
             f"{error.name!r}, which is not installed"
         ) from None
+    for warning in caught:
+        warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    return env
+
+
+class ExactRuler:
+    """The exact expected return of a policy from the start, by backward induction on `P`.
+
+    Sampled evaluation returns carry the noise of the episodes drawn; on an env that exposes
+    its transition model in the toy-text format (`P[s][a] = [(prob, next_state, reward,
+    terminated), ...]`, with `initial_state_distrib`) the expected undiscounted return within
+    the episode cap can be computed exactly instead, for any policy and for the optimum.
+    """
+
+    def __init__(self, env: gym.Env):
+        model = env.unwrapped.P
+        num_states, num_actions = len(model), len(model[0])
+        self.expected_reward = np.zeros((num_states, num_actions))
+        self.continuation = np.zeros((num_states, num_actions, num_states))  # P(s'|s,a), s' alive
+        for s, actions in model.items():
+            for a, outcomes in actions.items():
+                for prob, next_state, reward, terminated in outcomes:
+                    self.expected_reward[s, a] += prob * reward
+                    if not terminated:
+                        self.continuation[s, a, next_state] += prob
+        self.start = env.unwrapped.initial_state_distrib
+        # CliffWalking has no time limit: 1000 steps stand in for its endless horizon
+        self.horizon = env.spec.max_episode_steps or 1000
+        self.optimum = self.expected_return(None)
+
+    def expected_return(self, policy: np.ndarray | None) -> float:
+        """`policy`: pi(a | s) as a (states, actions) table, greedy actions as a (states,)
+        vector, or None for the optimal policy."""
+        if policy is not None and policy.ndim == 1:
+            policy = np.eye(self.expected_reward.shape[1])[policy]
+        values, increment = np.zeros(len(self.start)), None  # values with `step` steps to go
+        for step in range(self.horizon):
+            q_values = self.expected_reward + self.continuation @ values
+            new_values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(1)
+            new_increment, values = new_values - values, new_values
+            # At a fixed point the values stop changing; under a fixed policy (a linear map)
+            # values that changed by the same amount twice (-1 a step where it loops) always
+            # will. The remaining steps are then known: a 10^8-step cap needs no 10^8 steps.
+            if np.array_equal(new_increment, increment) and (
+                policy is not None or not increment.any()
+            ):
+                values = values + (self.horizon - step - 1) * increment
+                break
+            increment = new_increment
+        return float(self.start @ values)
+
+
+def exact_ruler(env: gym.Env) -> ExactRuler | None:
+    """The env's `ExactRuler`, or None where it exposes no model (or no Discrete states)."""
+    if hasattr(env.unwrapped, "P") and isinstance(env.observation_space, spaces.Discrete):
+        return ExactRuler(env)
+    return None
+
+
+def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
+    """Run `act(obs) -> action` for `episodes` episodes from `reset(seed=seed)`; return the
+    mean and std of the returns, the mean length, the success rate (None where the env reports
+    no `is_success`) and `returns`, the first 10,000 returns, to log. Running sums, not lists
+    of every episode: memory stays flat however many episodes."""
+    total, total_sq, total_length, successes, reports_success = 0.0, 0.0, 0, 0, True
+    returns = []
+    for episode in range(episodes):
+        obs, info = env.reset(seed=seed if episode == 0 else None)
+        episode_return, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            episode_return, total_length = episode_return + float(reward), total_length + 1
+            done = terminated or truncated
+        total, total_sq = total + episode_return, total_sq + episode_return**2
+        reports_success = reports_success and "is_success" in info
+        successes += bool(info.get("is_success"))
+        if episode < 10_000:
+            returns.append(episode_return)
+    mean = total / episodes
+    return {
+        "mean_return": mean,
+        "std_return": max(total_sq / episodes - mean**2, 0.0) ** 0.5,
+        "mean_length": total_length / episodes,
+        "success_rate": successes / episodes if reports_success else None,
+        "returns": np.array(returns),
+    }
+
+
+def check_can_record(env: gym.Env) -> None:
+    """Before any training: stop with one line where no video could be recorded."""
+    try:
+        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
+
+        env.reset()
+        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
+    except (ImportError, gym.error.DependencyNotInstalled) as error:
+        raise SystemExit(f"error: --capture-video: {error}") from None
+
+
+def record_episodes(env: gym.Env, act, video_dir: str, episodes: int, seed: int, writer=None):
+    """Record `episodes` episodes of `act(obs) -> action` into `video_dir`; return the MP4 paths.
+
+    Gymnasium's RecordVideo writes the files. With a TensorBoard `writer`, each episode also
+    goes in as `eval/video`, an animated GIF: TensorBoard shows videos as GIFs, and torch's
+    own `add_video` needs moviepy 1, where RecordVideo needs moviepy 2. `env` (made with
+    render_mode="rgb_array") must serve nothing else, so recording changes no logged number.
+    """
+    env = gym.wrappers.RecordVideo(
+        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
+    )
+    paths = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(act(obs))
+            done = terminated or truncated
+        if writer is not None:  # the frames stay in the wrapper until the next reset saves them
+            add_gif(writer, "eval/video", env.recorded_frames, episode, env.frames_per_sec)
+        paths.append(os.path.join(video_dir, f"greedy-episode-{episode}.mp4"))
+    env.close()
+    return paths
+
+
+def add_gif(writer, tag: str, frames: list[np.ndarray], step: int, fps: float) -> None:
+    """Add frames to a TensorBoard writer as one animated GIF image."""
+    from PIL import Image  # imported here, as the video pieces are needed only for videos
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    # a fast palette per frame: PIL's default adaptive one takes twice as long
+    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
+    gif = io.BytesIO()
+    images[0].save(
+        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+    )
+    height, width = frames[0].shape[:2]
+    image = Summary.Image(
+        height=height, width=width, colorspace=3, encoded_image_string=gif.getvalue()
+    )
+    writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 
 
 if "WindyGrid-v0" not in gym.registry:
@@ -268,4 +452,16 @@ if "WindyGrid-v0" not in gym.registry:
         entry_point="envs:WindyGrid",
         vector_entry_point="envs:WindyGridVectorEnv",
         max_episode_steps=200,
+    )
+
+
+if __name__ == "__main__":
+    env = gym.make("WindyGrid-v0")
+    grid, ruler = env.unwrapped, exact_ruler(env)
+    uniform = np.full((grid.observation_space.n, grid.action_space.n), 1 / grid.action_space.n)
+    print(grid_text(grid, {}))
+    print(
+        f"{grid.size}x{grid.size}, wind {grid.wind_prob}, {ruler.horizon}-step cap. Exact "
+        f"expected return from the start: optimum {ruler.optimum:.2f}, uniform random policy "
+        f"{ruler.expected_return(uniform):.2f}"
     )

@@ -1,16 +1,18 @@
 """Tabular Q-learning with an epsilon-greedy behaviour policy.
 
 Q(s, a) <- Q(s, a) + alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)), with the target r alone
-past a terminal state. Epsilon decays exponentially per episode from `start_e` to `end_e`.
-Works on any Gymnasium env with discrete observations and actions (WindyGrid-v0 by default,
-FrozenLake-v1, CliffWalking-v1, Taxi-v4); where the env exposes its transition model `P`,
-the greedy policy's exact expected return is computed beside the optimum.
+past a terminal state. Epsilon decays exponentially with the run's progress from `start_e` to
+`end_e`, once per episode. Works on any Gymnasium env with discrete observations and actions
+(WindyGrid-v0 by default, FrozenLake-v1, CliffWalking-v1, Taxi-v4); where the env exposes its
+transition model `P`, the greedy policy's exact expected return is computed beside the optimum.
 """
 
-import io
 import math
 import os
 import random
+import re
+import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -19,9 +21,6 @@ from typing import Annotated
 import gymnasium as gym
 import numpy as np
 import tyro
-from matplotlib.figure import Figure
-from PIL import Image
-from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -45,8 +44,10 @@ class Args:
     """how many greedy episodes to record with --capture-video"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (discrete observations and actions)"""
-    total_episodes: int = 3000
-    """number of training episodes"""
+    total_episodes: int | None = 3000
+    """training episodes (the run ends with whichever budget runs out first)"""
+    total_timesteps: int | None = None
+    """training environment steps (the run ends with whichever budget runs out first)"""
     learning_rate: float = 0.1
     """the step size alpha of the Q update"""
     gamma: float = 0.99
@@ -56,7 +57,7 @@ class Args:
     end_e: float = 0.05
     """the epsilon that exploration decays towards"""
     exploration_decay: float = 3.0
-    """epsilon = end_e + (start_e - end_e) * exp(-exploration_decay * episode / total_episodes)"""
+    """epsilon = end_e + (start_e - end_e) * exp(-exploration_decay * fraction of the run done)"""
     max_episode_steps: Annotated[
         int | None,
         tyro.conf.arg(help_behavior_hint="(default: the env's limit; 1000 where it has none)"),
@@ -64,6 +65,10 @@ class Args:
     """episode cap"""
     eval_episodes: int = 200
     """number of greedy evaluation episodes after training"""
+    eval_interval: int = 0
+    """run a short greedy evaluation every this many environment steps (0: only after training)"""
+    interval_eval_episodes: int = 10
+    """episodes in each of those short greedy evaluations"""
     save_model: bool = False
     """whether to save the Q table (q_table.npy) into the run folder"""
     load_model: str | None = None
@@ -73,36 +78,39 @@ class Args:
 
 
 def check_args(args: Args) -> None:
-    # nan passes every range check below (each comparison is False), so refuse it first
-    not_finite = [
-        f"--{name.replace('_', '-')} must be a finite number"
-        for name, value in vars(args).items()
+    """One line for every flag value that would fail later, or fail silently."""
+    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
+    problems = [
+        f"{flag} must be a finite number"
+        for flag, value in flags.items()
         if isinstance(value, float) and not math.isfinite(value)
     ]
-    if not_finite:
-        raise SystemExit("error: " + "; ".join(not_finite))
-    problems = [
-        message
-        for bad, message in [
-            (args.seed < 0, "--seed must be >= 0"),
-            (args.total_episodes < 1, "--total-episodes must be at least 1"),
-            (not 0 < args.learning_rate <= 1, "--learning-rate must be in (0, 1]"),
-            (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
-            (not 0 <= args.end_e <= args.start_e <= 1, "need 0 <= --end-e <= --start-e <= 1"),
-            (args.exploration_decay < 0, "--exploration-decay must be >= 0"),
-            (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
-            (args.video_episodes < 1, "--video-episodes must be at least 1"),
-            (
-                args.max_episode_steps is not None and args.max_episode_steps < 1,
-                "--max-episode-steps must be at least 1",
-            ),
-            (
-                args.load_model is not None and not os.path.isfile(str(args.load_model)),
-                f"--load-model: no such file {args.load_model}",
-            ),
+    if not problems:  # nan passes every range check below (each comparison is False)
+        counts_from_zero = ("--seed", "--eval-interval")  # every other int flag counts from 1
+        problems = [
+            f"{flag} must be at least 1"
+            for flag, value in flags.items()
+            if type(value) is int and value < 1 and flag not in counts_from_zero
         ]
-        if bad
-    ]
+        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+        checks = {
+            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+                not plain_name or "__" in args.exp_name
+            ),
+            "set --total-episodes or --total-timesteps": not (
+                args.total_episodes or args.total_timesteps
+            ),
+            "--eval-interval must be >= 0": args.eval_interval < 0,
+            "--learning-rate must be in (0, 1]": not 0 < args.learning_rate <= 1,
+            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+            "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
+            "--exploration-decay must be >= 0": args.exploration_decay < 0,
+            f"--load-model: no such file {args.load_model}": (
+                args.load_model is not None and not os.path.isfile(args.load_model)
+            ),
+        }
+        problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
@@ -141,12 +149,26 @@ def load_q_table(path: str, num_states: int, num_actions: int) -> np.ndarray:
             f"error: cannot load {path}: it holds a {table.shape} table; this env needs "
             f"({num_states}, {num_actions})"
         )
+    if not np.isfinite(table).all():
+        raise SystemExit(f"error: cannot load {path}: it holds NaN or infinite values")
     return table.astype(float)
 
 
-def epsilon_at(episode: int, args: Args) -> float:
-    fraction = episode / args.total_episodes
-    return args.end_e + (args.start_e - args.end_e) * math.exp(-args.exploration_decay * fraction)
+def budget_spent(episodes: int, steps: int, args: Args) -> float:
+    """The fraction of the run done, in whichever budget (episodes or steps) ends it first."""
+    return max(
+        episodes / (args.total_episodes or math.inf), steps / (args.total_timesteps or math.inf)
+    )
+
+
+def logs_episode(episode: int) -> bool:
+    """Whether to log the `episode`-th episode: each up to 10,000, then every 10th up to 100,000,
+    every 100th up to a million, ...: 9,000 points a decade, so a long run's log stays small."""
+    return episode % 10 ** max(0, len(str(episode)) - 4) == 0
+
+
+def epsilon_at(progress: float, args: Args) -> float:
+    return args.end_e + (args.start_e - args.end_e) * math.exp(-args.exploration_decay * progress)
 
 
 def q_learning_update(q_table, obs, action, reward, next_obs, terminated, learning_rate, gamma):
@@ -159,16 +181,16 @@ def q_learning_update(q_table, obs, action, reward, next_obs, terminated, learni
     return td_error
 
 
-def run_episode(env: gym.Env, q_table, epsilon: float, args: Args, abs_td_errors: list) -> float:
-    """One training episode: epsilon-greedy steps, each followed by its Q update.
-
-    Appends every step's |TD error| to `abs_td_errors`; returns the episode's return. (A
-    function, not inline in the main block: CPython reads locals faster than globals.)
-    """
+def run_episode(env: gym.Env, q_table, epsilon: float, global_step: int, abs_td_errors, args):
+    """One training episode, cut where the step budget ends: epsilon-greedy steps, each
+    followed by its update. Appends each step's |TD error| to `abs_td_errors`; returns the
+    episode's return, length and mean |TD error|. (A function: CPython reads locals faster
+    than the main block's globals.)"""
     num_actions, learning_rate, gamma = len(q_table[0]), args.learning_rate, args.gamma
+    max_steps = (args.total_timesteps or math.inf) - global_step
     obs, _ = env.reset()
-    episode_return, done = 0.0, False
-    while not done:
+    episode_return, length, total_abs_td, done = 0.0, 0, 0.0, False
+    while not done and length < max_steps:
         if random.random() < epsilon:
             action = random.randrange(num_actions)
         else:
@@ -179,104 +201,14 @@ def run_episode(env: gym.Env, q_table, epsilon: float, args: Args, abs_td_errors
             q_table, obs, action, reward, next_obs, terminated, learning_rate, gamma
         )
         abs_td_errors.append(abs(td_error))
-        episode_return += reward
+        total_abs_td += abs(td_error)
+        episode_return, length = episode_return + reward, length + 1
         obs, done = next_obs, terminated or truncated
-    return episode_return
+    return episode_return, length, total_abs_td / length
 
 
-def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
-    """Expected undiscounted return from the start distribution within `horizon` steps.
-
-    `policy[s, a]` holds action probabilities; None gives the optimum. Computed by backward
-    induction on the env's transition model `P`, so it carries no sampling noise.
-    """
-    model = env.unwrapped.P
-    num_states, num_actions = len(model), len(model[0])
-    expected_reward = np.zeros((num_states, num_actions))
-    continuation = np.zeros((num_states, num_actions, num_states))  # P(s' | s, a), s' not terminal
-    for s, actions in model.items():
-        for a, outcomes in actions.items():
-            for prob, next_state, reward, terminated in outcomes:
-                expected_reward[s, a] += prob * reward
-                if not terminated:
-                    continuation[s, a, next_state] += prob
-    values = np.zeros(num_states)
-    for _ in range(horizon):
-        q_values = expected_reward + continuation @ values
-        values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(axis=1)
-    return float(env.unwrapped.initial_state_distrib @ values)
-
-
-def evaluate(env: gym.Env, q_table: np.ndarray, episodes: int, seed: int):
-    """Run the greedy policy; return episodic returns, lengths and successes (None if unknown)."""
-    returns, lengths, successes = [], [], []
-    for episode in range(episodes):
-        obs, info = env.reset(seed=seed if episode == 0 else None)
-        episode_return, length, done = 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(int(q_table[obs].argmax()))
-            episode_return, length, done = (
-                episode_return + reward,
-                length + 1,
-                terminated or truncated,
-            )
-        returns.append(episode_return)
-        lengths.append(length)
-        successes.append(info.get("is_success"))
-    has_success = all(s is not None for s in successes)
-    return np.array(returns), np.array(lengths), np.array(successes) if has_success else None
-
-
-def check_can_record(env: gym.Env) -> None:
-    """Before any training: stop with one line where no video could be recorded."""
-    try:
-        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
-
-        env.reset()
-        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
-    except (ImportError, gym.error.DependencyNotInstalled) as error:
-        raise SystemExit(f"error: --capture-video: {error}") from None
-
-
-def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
-    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
-
-    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
-    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
-    changes no logged number.
-    """
-    env = gym.wrappers.RecordVideo(
-        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
-    )
-    videos = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
-        frames, done = [env.render()], False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(act(obs))
-            frames.append(env.render())
-            done = terminated or truncated
-        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
-    env.close()
-    return videos
-
-
-def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
-    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
-
-    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
-    """
-    # a fast palette per frame: PIL's default adaptive one takes twice as long
-    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
-    gif = io.BytesIO()
-    images[0].save(
-        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
-    )
-    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
-                          encoded_image_string=gif.getvalue())  # fmt: skip
-    writer._get_file_writer().add_summary(
-        Summary(value=[Summary.Value(tag=tag, image=image)]), step
-    )
+def greedy_action(q_table: np.ndarray, obs) -> int:
+    return int(np.argmax(q_table[obs]))  # a row of the list table, or of the array
 
 
 def visited_states(q_table: np.ndarray) -> np.ndarray:
@@ -288,27 +220,8 @@ def visited_states(q_table: np.ndarray) -> np.ndarray:
     return (q_table != 0).any(axis=1)
 
 
-def value_heatmap(grid: envs.WindyGrid, q_table: np.ndarray) -> Figure:
-    """V(s) = max_a Q(s, a) as a heatmap, the greedy action in every visited open cell."""
-    visited = visited_states(q_table)
-    blank = (grid.terminal | ~visited).reshape(grid.size, grid.size)
-    values = np.ma.masked_array(q_table.max(axis=1).reshape(blank.shape), mask=blank)
-    fig = Figure(figsize=(6, 5.2))
-    ax = fig.subplots()
-    image = ax.imshow(values, cmap="viridis")  # terminal and unvisited cells have no value
-    fig.colorbar(image, ax=ax, label="V(s) = max_a Q(s, a)")
-    for s, action in enumerate(q_table.argmax(axis=1)):
-        mark = "G" if s == grid.goal_state else "#" if s in grid.lava_states else "↑↓←→"[action]
-        mark = mark if visited[s] or grid.terminal[s] else "?"
-        colour = "white" if visited[s] and not grid.terminal[s] else "black"
-        ax.text(s % grid.size, s // grid.size, mark, ha="center", va="center", color=colour)
-    ax.set_title("Greedy policy and state values (?: never visited)")
-    ax.set_xticks(range(grid.size))
-    ax.set_yticks(range(grid.size))
-    return fig
-
-
 if __name__ == "__main__":
+    # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
     check_args(args)
     if args.track:
@@ -320,27 +233,28 @@ if __name__ == "__main__":
     eval_env = make_env(args.env_id, args.max_episode_steps)
     if args.capture_video:
         video_env = make_env(args.env_id, args.max_episode_steps, render_mode="rgb_array")
-        check_can_record(video_env)
+        envs.check_can_record(video_env)
     num_states, num_actions = env.observation_space.n, env.action_space.n
-    if args.load_model is not None:
-        saved_table = load_q_table(args.load_model, num_states, num_actions)
-    has_model = hasattr(env.unwrapped, "P")
-    if has_model:
-        horizon = env.spec.max_episode_steps
-        optimum = exact_expected_return(env, horizon)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
+    # Python lists, not NumPy: the loop touches one entry at a time, and list indexing is
+    # several times faster than NumPy scalar indexing.
+    q_table = [[0.0] * num_actions for _ in range(num_states)]
+    if args.load_model is not None:
+        q_table = load_q_table(args.load_model, num_states, num_actions)
+    ruler = envs.exact_ruler(env)  # None where the env exposes no transition model
 
-    unix_time = int(time.time())
+    def act(obs):  # the greedy policy, for the evaluations and the videos
+        return greedy_action(q_table, obs)
+
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
-    suffix = "-eval" if args.load_model is not None else ""
-    while True:  # never reuse another run's folder
-        run_dir = os.path.join(
-            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
-        )
+    suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
+    while True:  # never reuse another run's folder: if this second's is taken, the next one
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
+        run_dir = os.path.join(args.runs_dir, run_name)
         try:
             os.makedirs(run_dir)
             break
@@ -349,12 +263,14 @@ if __name__ == "__main__":
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     if args.track:
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
-            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
             config=vars(args),
-            name=os.path.basename(run_dir),
+            name=run_name,
             dir=run_dir,
             save_code=True,
         )
@@ -363,123 +279,135 @@ if __name__ == "__main__":
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
+    # TensorBoard's add_scalar takes about 50 us, as long as dozens of steps here, so scalars
+    # wait in a list, written at each progress report and at least every 5 s of training.
+    scalars = deque()  # (tag, value, step)
 
-    # Python lists, not NumPy: the loop touches one entry at a time, and list indexing is
-    # several times faster than NumPy scalar indexing.
-    q_table = [[0.0] * num_actions for _ in range(num_states)]
-    abs_td_errors = []
-    global_step, train_seconds, regret = 0, 0.0, 0.0
-    if args.load_model is None:
-        # TensorBoard's pure-Python writer costs about 25 us a scalar, as much as ten env
-        # steps, so episode scalars are buffered and written outside the timed loop: at each
-        # progress report, and at least every few seconds, so that a killed run keeps all
-        # but its last seconds.
-        pending_logs, recent_returns = [], deque(maxlen=100)
-        report_every = max(1, args.total_episodes // 10)
-        started = time.perf_counter()
-        for episode in range(args.total_episodes):
-            epsilon = epsilon_at(episode, args)
-            episode_start = len(abs_td_errors)
-            episode_return = run_episode(env, q_table, epsilon, args, abs_td_errors)
-            length = len(abs_td_errors) - episode_start
-            global_step += length
-            mean_abs_td = sum(abs_td_errors[episode_start:]) / length
-            pending_logs.append((global_step, episode_return, length, epsilon, mean_abs_td))
+    def write_scalars():
+        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
+            writer.add_scalar(*scalars.popleft())
+        writer.flush()
+
+    episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        # Training: the loop over episodes; each step's update is in run_episode.
+        # Memory stays flat however long the run: the last 2000 |TD errors| (for the summary,
+        # beside the first 2000) and the last 100 returns (for the progress line).
+        first_abs_td, abs_td_errors, recent_returns = [], deque(maxlen=2000), deque(maxlen=100)
+        progress, reported_progress, evaluations = 0.0, 0.0, 0
+        started = last_print = time.perf_counter()
+        while args.load_model is None and progress < 1:
+            epsilon = epsilon_at(progress, args)
+            episode_return, length, mean_abs_td = run_episode(
+                env, q_table, epsilon, global_step, abs_td_errors, args
+            )
+            episode, global_step = episode + 1, global_step + length
             recent_returns.append(episode_return)
+            if ruler:  # what the episodes so far fell short of the optimum
+                regret += ruler.optimum - episode_return
+            if logs_episode(episode):  # each episode at the step at which it ended
+                scalars.append(("charts/episodic_return", episode_return, global_step))
+                scalars.append(("charts/episodic_length", length, global_step))
+                scalars.append(("charts/epsilon", epsilon, global_step))
+                scalars.append(("losses/td_error", mean_abs_td, global_step))
+                if ruler:
+                    scalars.append(("charts/regret", regret, global_step))
+            if len(first_abs_td) < 2000:
+                first_abs_td += list(abs_td_errors)[-length:][: 2000 - len(first_abs_td)]
 
-            report = (episode + 1) % report_every == 0 or episode + 1 == args.total_episodes
-            if report or time.perf_counter() - started >= 5.0:
+            progress = budget_spent(episode, global_step, args)
+            report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
+            evaluate_now = args.eval_interval and global_step // args.eval_interval > evaluations
+            if report or evaluate_now or time.perf_counter() - started >= 5.0:
                 train_seconds += time.perf_counter() - started
-                for step, episode_return, length, epsilon, mean_abs_td in pending_logs:
-                    writer.add_scalar("charts/episodic_return", episode_return, step)
-                    writer.add_scalar("charts/episodic_length", length, step)
-                    writer.add_scalar("charts/epsilon", epsilon, step)
-                    writer.add_scalar("losses/td_error", mean_abs_td, step)
-                    if has_model:  # what the episodes so far fell short of the optimum
-                        regret += optimum - episode_return
-                        writer.add_scalar("charts/regret", regret, step)
-                writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
-                if has_model and report:  # a learning curve free of evaluation noise
-                    greedy_table = np.eye(num_actions)[np.argmax(q_table, axis=1)]
-                    expected_return = exact_expected_return(env, horizon, greedy_table)
-                    writer.add_scalar("charts/expected_return", expected_return, global_step)
-                if report:
-                    print(
-                        f"episode={episode + 1}/{args.total_episodes} global_step={global_step} "
-                        f"mean_return={np.mean(recent_returns):.2f} epsilon={epsilon:.3f} "
-                        f"SPS={int(global_step / train_seconds)}"
+                sps = int(global_step / train_seconds)
+                scalars.append(("charts/SPS", sps, global_step))
+                if ruler and (report or evaluate_now):  # a learning curve free of evaluation noise
+                    greedy = np.argmax(q_table, axis=1)
+                    scalars.append(
+                        ("charts/expected_return", ruler.expected_return(greedy), global_step)
                     )
-                pending_logs.clear()
-                writer.flush()  # the writer's thread would otherwise compete with the timed loop
+                if evaluate_now:
+                    evaluations = global_step // args.eval_interval
+                    greedy = envs.evaluate(
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
+                    )
+                    scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    scalars.append(("charts/train_seconds", train_seconds, global_step))
+                if report or time.perf_counter() - last_print >= 30.0:
+                    reported_progress, last_print = progress, time.perf_counter()
+                    print(
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"epsilon={epsilon:.3f} SPS={sps}"
+                    )
+                write_scalars()
                 started = time.perf_counter()
-        window = min(2000, len(abs_td_errors))
-        print(
-            f"mean |TD error|: first {window} updates {np.mean(abs_td_errors[:window]):.3f}, "
-            f"last {window} updates {np.mean(abs_td_errors[-window:]):.3f}"
-        )
+        if abs_td_errors:
+            print(
+                f"mean |TD error|: first {len(first_abs_td)} updates {np.mean(first_abs_td):.3f}, "
+                f"last {len(abs_td_errors)} updates {np.mean(abs_td_errors):.3f}"
+            )
+
+        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
         q_table = np.array(q_table)
-    else:
-        q_table = saved_table
-    returns, lengths, successes = evaluate(
-        eval_env, q_table, args.eval_episodes, args.seed + 10_000
-    )
-    for episode, episode_return in enumerate(returns):
-        writer.add_scalar("eval/episodic_return", episode_return, episode)
-    summary = {"eval_mean_return": float(np.mean(returns))}
-    if successes is not None:
-        summary["eval_success_rate"] = float(np.mean(successes))
-        writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
-    if has_model:
-        greedy_table = np.eye(num_actions)[q_table.argmax(axis=1)]
-        summary["eval_expected_return"] = exact_expected_return(env, horizon, greedy_table)
-        writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
-        writer.add_scalar("eval/optimal_return", optimum, global_step)
+        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        for episode, episode_return in enumerate(evaluation["returns"]):
+            scalars.append(("eval/episodic_return", episode_return, episode))
+        summary = {"eval_mean_return": evaluation["mean_return"]}
+        if evaluation["success_rate"] is not None:
+            summary["eval_success_rate"] = evaluation["success_rate"]
+            scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        if ruler:
+            summary["eval_expected_return"] = ruler.expected_return(q_table.argmax(axis=1))
+            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{summary['eval_expected_return']:.3f}, optimum {ruler.optimum:.3f}"
+            )
         print(
-            f"exact expected return over {horizon} steps: greedy policy "
-            f"{summary['eval_expected_return']:.3f}, optimum {optimum:.3f}"
+            f"greedy evaluation, {args.eval_episodes} episodes: mean return "
+            f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
+            f"mean length {evaluation['mean_length']:.1f}"
         )
-    print(
-        f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
-        f"(std {np.std(returns):.3f}), mean length {np.mean(lengths):.1f}"
-    )
+        write_scalars()
 
-    if isinstance(env.unwrapped, envs.WindyGrid):
-        grid = env.unwrapped
-        visited = visited_states(q_table)
-        arrows = {
-            s: envs.ARROWS[a] if visited[s] else "?" for s, a in enumerate(q_table.argmax(axis=1))
-        }
-        for s in [grid.goal_state, *grid.lava_states]:
-            del arrows[s]
-        print("greedy policy (?: never visited):\n" + envs.grid_text(grid, arrows))
-        figure = value_heatmap(grid, q_table)
-        figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
-        writer.add_figure("eval/value_heatmap", figure, global_step)
-    if args.capture_video:
-        videos = record_videos(
-            video_env, lambda obs: int(q_table[obs].argmax()),
-            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
-        )  # fmt: skip
-        fps = video_env.metadata.get("render_fps", 30)
-        for episode, (_, frames) in enumerate(videos):
-            add_video(writer, "eval/video", frames, episode, fps)
-        if args.track:
-            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
-        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
-    if args.save_model:
-        np.save(os.path.join(run_dir, "q_table.npy"), q_table)
-        print(f"model saved to {os.path.join(run_dir, 'q_table.npy')}")
+        if isinstance(env.unwrapped, envs.WindyGrid):
+            grid = env.unwrapped
+            visited = visited_states(q_table)
+            print("greedy policy (?: never visited):")
+            print(envs.policy_text(grid, q_table.argmax(axis=1), visited))
+            figure = envs.value_heatmap(grid, q_table.max(axis=1), q_table.argmax(axis=1), visited)
+            figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
+            writer.add_figure("eval/value_heatmap", figure, global_step)
+        if args.capture_video:
+            video_dir = os.path.join(run_dir, "videos")
+            paths = envs.record_episodes(
+                video_env, act, video_dir, args.video_episodes, args.seed + 10_000, writer
+            )
+            if args.track:
+                wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
+            print(f"{len(paths)} videos in {video_dir}")
+        if args.save_model:
+            np.save(os.path.join(run_dir, "q_table.npy"), q_table)
+            print(f"model saved to {os.path.join(run_dir, 'q_table.npy')}")
 
+    except KeyboardInterrupt:
+        write_scalars()
+        print(
+            f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
     env.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
-    print(
-        "summary "
-        + " ".join(
-            f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
-        )
-        + f" run_dir={run_dir}"
-    )
+    pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+    print("summary", *pairs, f"run_dir={run_dir}")

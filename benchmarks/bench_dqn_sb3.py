@@ -2,8 +2,9 @@
 
 For each seed, one SB3 run and then one `dqn.py` run, one at a time on the same machine. Both
 train at the same update ratio (a gradient step per two environment steps) and are judged by
-the same code, `dqn.evaluate`: every 10,000 environment steps, 10 greedy episodes from eval seed
-10,000 + seed, outside the training clock. The table gives, per run, the first step and the
+the same code, `envs.evaluate` of `dqn.greedy_action`: every 10,000 environment steps (dqn.py:
+at the first episode end past each), 10 greedy episodes from eval seed 10,000 + seed, outside
+the training clock. The table gives, per run, the first step and the
 training seconds at which that 10-episode greedy mean reached 475, and the final 100-episode
 greedy mean (SB3: after its 50k-step budget; dqn.py: its own budget, below).
 
@@ -26,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 from scripttools import read_scalars  # noqa: E402
 
-from dqn import evaluate  # noqa: E402
+import envs  # noqa: E402
+from dqn import greedy_action  # noqa: E402
 
 THRESHOLD, EVAL_INTERVAL, EVAL_EPISODES = 475.0, 10_000, 10
 # rl-baselines3-zoo, hyperparams/dqn.yml, CartPole-v1: 128 gradient steps every 256 env steps
@@ -63,18 +65,19 @@ def run_sb3(seed: int) -> tuple[list, float]:
             if self.num_timesteps % EVAL_INTERVAL == 0:
                 paused = time.perf_counter()
                 train_seconds = paused - self.started - self.eval_seconds
-                returns, _, _ = evaluate(
-                    eval_env, self.model.q_net, EVAL_EPISODES, seed + 10_000, self.model.device
-                )
-                self.records.append((self.num_timesteps, train_seconds, returns.mean()))
+                evaluation = envs.evaluate(eval_env, act, EVAL_EPISODES, seed + 10_000)
+                self.records.append((self.num_timesteps, train_seconds, evaluation["mean_return"]))
                 self.eval_seconds += time.perf_counter() - paused
             return True
 
     model = DQN("MlpPolicy", "CartPole-v1", seed=seed, device="cpu", **SB3_SETTINGS)
+
+    def act(obs):  # SB3's greedy action, through the same code as dqn.py's
+        return greedy_action(model.q_net, obs, model.device)
+
     callback = GreedyEvaluation()
     model.learn(SB3_STEPS, callback=callback)
-    returns, _, _ = evaluate(eval_env, model.q_net, 100, seed + 10_000, model.device)
-    return callback.records, float(returns.mean())
+    return callback.records, envs.evaluate(eval_env, act, 100, seed + 10_000)["mean_return"]
 
 
 def run_dqn(seed: int, runs_dir: Path) -> tuple[list, float]:

@@ -3,6 +3,7 @@
 import io
 import os
 import runpy
+import signal
 import subprocess
 import sys
 from contextlib import redirect_stderr, redirect_stdout
@@ -39,6 +40,8 @@ def run_in_process(script: str, *args: str, check: bool = True) -> subprocess.Co
     """
     stdout, stderr, argv = io.StringIO(), io.StringIO(), sys.argv
     sys.argv, returncode = [str(ROOT / script), *args], 0
+    # the scripts install Ctrl-C and SIGTERM handlers of their own: give pytest its own back
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with redirect_stdout(stdout), redirect_stderr(stderr):
             runpy.run_path(str(ROOT / script), run_name="__main__")
@@ -50,6 +53,8 @@ def run_in_process(script: str, *args: str, check: bool = True) -> subprocess.Co
             returncode = exit_.code or 0
     finally:
         sys.argv = argv
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     result = subprocess.CompletedProcess(sys.argv, returncode, stdout.getvalue(), stderr.getvalue())
     if check:
         assert returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
@@ -84,3 +89,55 @@ def assert_user_error(result: subprocess.CompletedProcess, *fragments: str) -> N
     assert len(lines) == 1 and lines[0].startswith("error:"), result.stderr
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
+
+
+def interrupt_script(script: str, *args: str, sig=signal.SIGINT) -> subprocess.CompletedProcess:
+    """Start `python script args...`, send `sig` once it prints its first progress line, and
+    return what it printed and its exit status (a real process: signals need one)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / script), *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    first_line = process.stdout.readline()
+    process.send_signal(sig)
+    stdout, stderr = process.communicate(timeout=120)
+    return subprocess.CompletedProcess(
+        process.args, process.returncode, first_line + stdout, stderr
+    )
+
+
+def wandb_history(offline_run: str) -> dict[str, list[float]]:
+    """Every history value of an offline W&B run, by key, read from its `.wandb` file: a
+    LevelDB-style log (a 7-byte header, then 32 KiB blocks of records, each with a 7-byte
+    header: CRC, length, type full/first/middle/last) of wandb's protobuf `Record`s."""
+    import json
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    (path,) = Path(offline_run).glob("*.wandb")
+    data, position, records, pending = path.read_bytes(), 7, [], b""
+    while position + 7 <= len(data):
+        if (left := 32768 - position % 32768) < 7:  # a block's tail too short for a header
+            position += left
+            continue
+        _, length, kind = struct.unpack("<IHB", data[position : position + 7])
+        chunk, position = data[position + 7 : position + 7 + length], position + 7 + length
+        if kind == 0:
+            break
+        pending = chunk if kind in (1, 2) else pending + chunk
+        if kind in (1, 4):
+            records.append(pending)
+    history = {}
+    for raw in records:
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(raw)
+        for item in record.history.item if record.WhichOneof("record_type") == "history" else []:
+            key = item.key or "/".join(item.nested_key)
+            history.setdefault(key, []).append(json.loads(item.value_json))
+    return history

@@ -1,7 +1,7 @@
 """DQN: the TD target, the replay buffer, the schedule, the target network, the script."""
 
-import inspect
 import os
+import signal
 
 import gymnasium as gym
 import imageio.v3 as iio
@@ -9,18 +9,23 @@ import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import (
+    assert_user_error,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+    run_script,
+)
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs  # noqa: F401  (registers WindyGrid-v0)
-import qlearning_tabular
 from dqn import (
     Args,
     QNetwork,
     ReplayBuffer,
+    budget_spent,
     dqn_update,
     epsilon_at,
-    exact_expected_return,
     td_target,
     update_target,
 )
@@ -114,10 +119,10 @@ def test_sampling_draws_whole_transitions_from_the_filled_slots_only():
 
 def test_epsilon_decays_linearly_over_the_exploration_fraction():
     args = Args(total_timesteps=1000, exploration_fraction=0.5, start_e=1.0, end_e=0.05)
-    assert epsilon_at(0, args) == 1.0
-    assert epsilon_at(250, args) == pytest.approx(0.525)
-    assert epsilon_at(500, args) == pytest.approx(0.05)
-    assert epsilon_at(999, args) == 0.05
+    assert epsilon_at(budget_spent(0, 0, args), args) == 1.0
+    assert epsilon_at(budget_spent(3, 250, args), args) == pytest.approx(0.525)
+    assert epsilon_at(budget_spent(5, 500, args), args) == pytest.approx(0.05)
+    assert epsilon_at(budget_spent(9, 999, args), args) == 0.05
 
 
 def test_target_update_hard_copy_and_polyak():
@@ -130,12 +135,6 @@ def test_target_update_hard_copy_and_polyak():
     update_target(target, online, 1.0)
     for new, source in zip(target.parameters(), online.parameters(), strict=True):
         assert torch.equal(new, source)
-
-
-def test_the_exact_ruler_is_the_one_of_the_tabular_script():
-    source = inspect.getsource(exact_expected_return)
-    assert source == inspect.getsource(qlearning_tabular.exact_expected_return)
-    assert exact_expected_return(gym.make("WindyGrid-v0"), 200) == pytest.approx(80.2079, 1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -174,9 +173,9 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     epsilons = [v for _, v in scalars["charts/epsilon"]]
     assert epsilons[0] < 1.0 and all(a >= b for a, b in zip(epsilons, epsilons[1:], strict=False))
     assert epsilons[-1] == pytest.approx(0.05)  # the schedule ends at half the budget
-    # one loss point per 100 steps once learning has started (after step 400)
+    # the last update's loss of each episode, once learning has started (step 402, train every 2)
     loss_steps = [step for step, _ in scalars["losses/td_loss"]]
-    assert loss_steps == list(range(500, 2001, 100))
+    assert loss_steps == [step for step in steps if step >= 402]
     assert [step for step, _ in scalars["losses/q_values"]] == loss_steps
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 20 and np.mean(evals) == pytest.approx(summary["eval_mean_return"], 1e-4)
@@ -184,9 +183,11 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     assert scalars["eval/expected_return"][0][1] == pytest.approx(summary["eval_expected_return"])
     assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
     assert summary["eval_expected_return"] <= 80.2079 + 1e-6
-    # the noise-free learning curve: one point at each of the 10 progress reports
+    # the noise-free learning curve: at the first episode end at or past each tenth
     curve = scalars["charts/expected_return"]
-    assert [step for step, _ in curve] == list(range(200, 2001, 200))
+    curve_steps = [step for step, _ in curve]
+    assert curve_steps[-1] == 2000 and set(curve_steps) <= set(steps)
+    assert all(any(m <= step < m + 200 for step in curve_steps) for m in range(200, 2001, 200))
     assert curve[-1][1] == pytest.approx(summary["eval_expected_return"], abs=1e-4)
     regret = scalars["charts/regret"]
     assert [step for step, _ in regret] == steps
@@ -238,8 +239,9 @@ def test_runs_on_box_observations(tmp_path):
     summary = result.summary
     assert "eval_success_rate" not in summary and "eval_expected_return" not in summary
     scalars = read_scalars(summary["run_dir"])
-    assert [step for step, _ in scalars["charts/greedy_return"]] == [300, 600]
-    assert [step for step, _ in scalars["charts/train_seconds"]] == [300, 600]
+    evaluated = [step for step, _ in scalars["charts/greedy_return"]]
+    assert 300 <= evaluated[0] < 400 and evaluated[1:] == [600]  # at the episode ends past them
+    assert [step for step, _ in scalars["charts/train_seconds"]] == evaluated
     assert "greedy policy" not in result.stdout
 
 
@@ -265,6 +267,10 @@ def test_bad_input_is_one_clear_line(tmp_path):
     torch.save(
         QNetwork(gym.spaces.Discrete(16), 4, (128,)).state_dict(), paths["weights of another env"]
     )
+    paths["weights holding NaN"] = tmp_path / "nan.pt"
+    nan_network = QNetwork(gym.spaces.Discrete(100), 4, (128,))
+    torch.nn.init.constant_(nan_network.network[0].bias, float("nan"))
+    torch.save(nan_network.state_dict(), paths["weights holding NaN"])
     paths["weights of a deeper network"] = tmp_path / "deeper.pt"
     torch.save(
         QNetwork(gym.spaces.Discrete(100), 4, (128, 128)).state_dict(),
@@ -280,18 +286,25 @@ def test_bad_input_is_one_clear_line(tmp_path):
         (["--train-frequency", "0", "--gradient-steps", "0"], ["--train-freq", "--gradient-st"]),
         (["--batch-size", "0", "--buffer-size", "0"], ["--batch-size", "--buffer-size"]),
         (["--hidden-sizes", "0"], ["--hidden-sizes"]),
-        (["--seed", "-1"], ["--seed must be >= 0"]),
+        (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--exp-name", "../x"], ["--exp-name must be one plain folder name"]),
+        (["--learning-starts", "50000", "--total-timesteps", "2000"],
+         ["--learning-starts 50000 is not below --total-timesteps 2000", "never train"]),
+        (["--total-timesteps", "None"], ["set --total-episodes or --total-timesteps"]),
         (["--learning-rate", "nan", "--tau", "inf"], ["--learning-rate must be a finite", "--tau"]),
         (["--load-model", "missing.pt"], ["no such file", "missing.pt"]),
         (["--load-model", str(paths["random bytes"])], ["cannot load", "not a state dict"]),
         (["--load-model", str(paths["a text file"])], ["cannot load", "not a state dict"]),
         (["--load-model", str(paths["a Q table"])], ["cannot load", "not a state dict"]),
-        (["--load-model", str(paths["a saved tensor"])], ["it holds a Tensor"]),
+        (["--load-model", str(paths["a saved tensor"])], ["not a state dict saved with --save-model (TypeError)"]),
         (["--load-model", str(paths["a pickled module"])], ["cannot load", "not a state dict"]),
         (["--load-model", str(paths["weights of another env"])],
-         ["network.0.weight has shape (128, 16) in the file and (128, 100) in this QNetwork"]),
+         ["size mismatch for network.0.weight", "torch.Size([128, 16]) from checkpoint",
+          "current model is torch.Size([128, 100])"]),
         (["--load-model", str(paths["weights of a deeper network"])],
-         ["network.2.weight has shape (128, 128) in the file and (4, 128)"]),
+         ['Unexpected key(s) in state_dict: "network.4.weight"']),
+        (["--load-model", str(paths["weights holding NaN"])], ["NaN or infinite weights"]),
     ]  # fmt: skip
     runs = tmp_path / "runs"
     for flags, fragments in cases:
@@ -304,3 +317,17 @@ def test_a_bad_flag_is_one_line_from_the_command_line_too(tmp_path):
     result = run_script("dqn.py", "--batch-size", "0", "--runs-dir", str(tmp_path), check=False)
     assert_user_error(result, "--batch-size must be at least 1")
     assert not os.listdir(tmp_path)
+
+
+def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
+    result = interrupt_script(
+        "dqn.py", "--total-timesteps", "100000", "--learning-starts", "100", "--runs-dir",
+        str(tmp_path), sig=signal.SIGTERM,
+    )  # fmt: skip
+    assert result.returncode == 130 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("interrupted at global_step=") and "keeps the logs" in line
+    (run_dir,) = tmp_path.iterdir()
+    scalars = read_scalars(run_dir)
+    assert scalars["charts/episodic_return"][-1][0] >= 10_000  # past the first tenth
+    assert "eval/episodic_return" not in scalars  # it stopped before the evaluation

@@ -278,3 +278,91 @@ def test_make_from_a_fresh_process():
 def test_make_reports_a_bad_id_in_one_line():
     with pytest.raises(SystemExit, match="error: cannot make environment 'NoSuchEnv-v0'"):
         envs.make("NoSuchEnv-v0")
+
+
+def test_make_shows_no_warning_on_the_way_to_an_error(recwarn):
+    with pytest.raises(SystemExit, match="Taxi-v4"):
+        envs.make("Taxi-v3")  # "out of date" before "deprecated": only the error is said
+    assert not [w for w in recwarn if "Taxi" in str(w.message)]
+    with pytest.warns(DeprecationWarning, match="out of date"):  # an env that is made warns
+        envs.make("CartPole-v0")
+
+
+def test_exact_ruler_on_windygrid_and_frozenlake():
+    ruler = envs.exact_ruler(gym.make("WindyGrid-v0"))
+    assert ruler.horizon == 200 and ruler.optimum == pytest.approx(80.2079, abs=1e-4)
+    assert ruler.expected_return(np.full((100, 4), 0.25)) == pytest.approx(-94.5849, abs=1e-4)
+    lake = envs.exact_ruler(gym.make("FrozenLake-v1"))
+    assert lake.horizon == 100 and lake.optimum == pytest.approx(0.744, abs=0.001)
+    assert envs.exact_ruler(gym.make("CartPole-v1")) is None  # no model P
+
+
+def test_greedy_actions_and_one_hot_tables_are_the_same_policy():
+    ruler = envs.exact_ruler(gym.make("WindyGrid-v0"))
+    actions = np.random.default_rng(0).integers(4, size=100)
+    assert ruler.expected_return(actions) == ruler.expected_return(np.eye(4)[actions])
+
+
+def test_exact_expected_return_matches_monte_carlo():
+    env = gym.make("WindyGrid-v0")
+    rng = np.random.default_rng(0)
+    policy_actions = rng.integers(4, size=100)
+    policy_actions[:50] = 1  # down through the first rows, so episodes do end
+    exact = envs.exact_ruler(env).expected_return(policy_actions)
+    evaluation = envs.evaluate(env, lambda obs: policy_actions[obs], 3000, seed=0)
+    returns = evaluation["returns"]
+    assert len(returns) == 3000 and evaluation["mean_return"] == pytest.approx(returns.mean())
+    assert evaluation["std_return"] == pytest.approx(returns.std())
+    assert abs(returns.mean() - exact) < 4 * returns.std() / np.sqrt(len(returns))
+
+
+def test_backward_induction_stops_early_with_the_same_values():
+    def full(env, horizon, policy):  # every step of the induction, no shortcut
+        model, (n, a) = env.unwrapped.P, (env.observation_space.n, env.action_space.n)
+        reward, go_on = np.zeros((n, a)), np.zeros((n, a, n))
+        for s in range(n):
+            for b in range(a):
+                for prob, nxt, r, terminated in model[s][b]:
+                    reward[s, b] += prob * r
+                    go_on[s, b, nxt] += 0 if terminated else prob
+        values = np.zeros(n)
+        for _ in range(horizon):
+            q = reward + go_on @ values
+            values = q.max(1) if policy is None else (q * policy).sum(1)
+        return env.unwrapped.initial_state_distrib @ values
+
+    rng = np.random.default_rng(1)
+    for env_id, cap in [("CliffWalking-v1", 3000), ("FrozenLake-v1", 500), ("WindyGrid-v0", 200)]:
+        env = gym.make(env_id, max_episode_steps=cap)
+        ruler, (n, a) = envs.exact_ruler(env), (env.observation_space.n, env.action_space.n)
+        policies = [None, np.eye(a)[rng.integers(a, size=n)], rng.dirichlet(np.ones(a), size=n)]
+        for policy in policies:
+            assert ruler.expected_return(policy) == pytest.approx(full(env, cap, policy), rel=1e-9)
+    # a policy that walks into the wall forever: -1 a step, 10^8 steps, no 10^8 iterations
+    cliff = envs.exact_ruler(gym.make("CliffWalking-v1", max_episode_steps=100_000_000))
+    assert cliff.optimum == -13.0
+    assert cliff.expected_return(np.zeros(48, dtype=int)) == -100_000_000.0
+
+
+def test_evaluate_reports_success_only_where_the_env_does():
+    lake = envs.evaluate(gym.make("FrozenLake-v1"), lambda obs: 1, 20, seed=0)
+    assert lake["success_rate"] is None  # FrozenLake's info has no is_success
+    grid = envs.evaluate(gym.make("WindyGrid-v0"), lambda obs: 1, 5, seed=0)
+    assert grid["success_rate"] == 0.0 and grid["mean_length"] > 1  # straight down: no goal
+
+
+def test_policy_text_marks_unvisited_cells_and_leaves_the_terminal_ones():
+    grid = envs.WindyGrid()
+    visited = np.zeros(100, dtype=bool)
+    visited[:10] = True
+    rows = envs.policy_text(grid, np.full(100, RIGHT), visited).splitlines()
+    assert rows[0] == " ".join(">" * 10) and rows[1].split()[3:7] == ["#"] * 4
+    assert rows[9].split()[-1] == "G" and rows[5].split() == ["?"] * 10
+
+
+def test_running_envs_py_shows_the_grid_and_its_exact_values():
+    result = subprocess.run(
+        [sys.executable, "envs.py"], cwd=ROOT, capture_output=True, text=True, check=True
+    )
+    assert "S . . ." in result.stdout and "# # # #" in result.stdout
+    assert "optimum 80.21" in result.stdout and "uniform random policy -94.58" in result.stdout

@@ -2,19 +2,21 @@
 
 import importlib.util
 import os
+import signal
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, read_scalars, run_in_process
+from scripttools import assert_user_error, interrupt_script, read_scalars, run_in_process
 
 import envs  # noqa: F401  (registers WindyGrid-v0)
 from qlearning_tabular import (
     Args,
+    budget_spent,
     epsilon_at,
-    exact_expected_return,
+    logs_episode,
     q_learning_update,
     visited_states,
 )
@@ -35,38 +37,24 @@ def test_no_bootstrap_past_a_terminal_state():
     assert q_table[0][0] == pytest.approx(2.0 + 9.8)
 
 
-def test_epsilon_decays_exponentially_from_start_to_end():
+def test_epsilon_decays_exponentially_with_the_run_s_progress():
     args = Args(total_episodes=3000)
-    assert epsilon_at(0, args) == 1.0
-    assert epsilon_at(1000, args) == pytest.approx(0.05 + 0.95 * np.exp(-1))
-    assert epsilon_at(3000, args) == pytest.approx(0.05 + 0.95 * np.exp(-3))
+    assert epsilon_at(budget_spent(0, 0, args), args) == 1.0
+    assert epsilon_at(budget_spent(1000, 0, args), args) == pytest.approx(0.05 + 0.95 * np.exp(-1))
+    assert epsilon_at(budget_spent(3000, 0, args), args) == pytest.approx(0.05 + 0.95 * np.exp(-3))
 
 
-def test_exact_expected_return_on_windygrid_and_frozenlake():
-    grid = gym.make("WindyGrid-v0")
-    assert exact_expected_return(grid, 200) == pytest.approx(80.2079, abs=1e-4)
-    uniform = np.full((100, 4), 0.25)
-    assert exact_expected_return(grid, 200, uniform) == pytest.approx(-94.5849, abs=1e-4)
-    lake = gym.make("FrozenLake-v1")
-    assert exact_expected_return(lake, 100) == pytest.approx(0.744, abs=0.001)
+def test_the_budget_that_ends_the_run_first_sets_its_progress():
+    both = Args(total_episodes=100, total_timesteps=1000)
+    assert budget_spent(10, 500, both) == 0.5 and budget_spent(60, 500, both) == 0.6
+    assert budget_spent(10, 500, Args(total_episodes=None, total_timesteps=1000)) == 0.5
 
 
-def test_exact_expected_return_matches_monte_carlo():
-    env = gym.make("WindyGrid-v0")
-    rng = np.random.default_rng(0)
-    policy_actions = rng.integers(4, size=100)
-    policy_actions[:50] = 1  # down through the first rows, so episodes do end
-    exact = exact_expected_return(env, 200, np.eye(4)[policy_actions])
-    returns = []
-    env.reset(seed=0)
-    for _ in range(3000):
-        obs, _ = env.reset()
-        total, done = 0.0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(policy_actions[obs])
-            total, done = total + reward, terminated or truncated
-        returns.append(total)
-    assert abs(np.mean(returns) - exact) < 4 * np.std(returns) / np.sqrt(len(returns))
+def test_long_runs_log_fewer_episodes_per_decade():
+    logged = [n for n in range(1, 1_000_001) if logs_episode(n)]
+    assert logged[:10_000] == list(range(1, 10_001))  # every episode of a default run
+    assert len([n for n in logged if 10_000 <= n < 100_000]) == 9_000  # then every 10th
+    assert len([n for n in logged if 100_000 <= n < 1_000_000]) == 9_000  # every 100th
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +95,7 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     assert scalars["eval/expected_return"][0][1] == pytest.approx(summary["eval_expected_return"])
     assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
     assert summary["eval_expected_return"] <= 80.2079 + 1e-6
+    assert "mean |TD error|: first 2000 updates" in result.stdout
     # the noise-free learning curve at each of the 10 progress reports
     curve = scalars["charts/expected_return"]
     assert len(curve) == 10 and curve[-1][0] == summary["env_steps"]
@@ -167,6 +156,7 @@ def bad_tables(folder):
         ("a torch agent.pt", "agent.pt"), ("an npz archive", "tables.npz"),
         ("a table of strings", "strings.npy"), ("an object array", "objects.npy"),
         ("random bytes", "random.npy"), ("a table of the wrong shape", "frozenlake.npy"),
+        ("a table holding NaN", "nan.npy"),
     ]}  # fmt: skip
     torch.save({"trunk.0.weight": torch.zeros(2, 2)}, paths["a torch agent.pt"])
     np.savez(paths["an npz archive"], q=np.zeros((100, 4)))
@@ -174,6 +164,7 @@ def bad_tables(folder):
     np.save(paths["an object array"], np.full((100, 4), None), allow_pickle=True)
     paths["random bytes"].write_bytes(os.urandom(1000))
     np.save(paths["a table of the wrong shape"], np.zeros((16, 4)))
+    np.save(paths["a table holding NaN"], np.full((100, 4), np.nan))
     return paths
 
 
@@ -185,7 +176,13 @@ def test_bad_input_is_one_clear_line(tmp_path):
         (["--total-episodes", "0"], ["--total-episodes"]),
         (["--learning-rate", "1.5", "--gamma", "2"], ["--learning-rate", "--gamma"]),
         (["--end-e", "0.5", "--start-e", "0.1"], ["--end-e"]),
-        (["--seed", "-1"], ["--seed must be >= 0"]),
+        (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--exp-name", "../../escape"], ["--exp-name must be one plain folder name"]),
+        (["--exp-name", "a/b"], ["--exp-name must be one plain folder name"]),
+        (["--exp-name", "x__1__2"], ["--exp-name must be one plain folder name"]),
+        (["--total-episodes", "None"], ["set --total-episodes or --total-timesteps"]),
+        (["--eval-interval", "-5"], ["--eval-interval must be >= 0"]),
         (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),
         (["--end-e", "nan", "--exploration-decay", "inf"], ["--end-e must", "--exploration-decay"]),
         (["--load-model", "missing/q_table.npy"], ["no such file", "missing/q_table.npy"]),
@@ -195,6 +192,7 @@ def test_bad_input_is_one_clear_line(tmp_path):
         (["--load-model", str(tables["an object array"])], ["not a .npy file saved"]),
         (["--load-model", str(tables["random bytes"])], ["not a .npy file saved"]),
         (["--load-model", str(tables["a table of the wrong shape"])], ["(16, 4)", "(100, 4)"]),
+        (["--load-model", str(tables["a table holding NaN"])], ["NaN or infinite values"]),
     ]
     if importlib.util.find_spec("jax") is None:
         cases.append((["--env-id", "tabular/CliffWalking-v0"], ["needs the Python package 'jax'"]))
@@ -251,3 +249,40 @@ def test_a_table_of_the_wrong_shape_is_rejected(tmp_path):
     )  # fmt: skip
     assert_user_error(result, "(16, 4)", "(100, 4)")
     assert not (tmp_path / "r").exists()
+
+
+def test_the_step_budget_ends_the_run_mid_episode_and_the_interval_evaluations_follow(tmp_path):
+    result = run_in_process(
+        "qlearning_tabular.py", "--total-episodes", "None", "--total-timesteps", "5000",
+        "--eval-interval", "1000", "--interval-eval-episodes", "3", "--eval-episodes", "5",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert result.summary["env_steps"] == 5000
+    scalars = read_scalars(result.summary["run_dir"])
+    # at the first episode end at or past each 1000 steps, and the last at the budget's end
+    steps = [step for step, _ in scalars["charts/greedy_return"]]
+    assert len(steps) == 5 and steps[-1] == 5000
+    assert [step // 1000 for step in steps] == [1, 2, 3, 4, 5]
+    assert all(0 <= step % 1000 < 200 for step in steps)  # within an episode of the multiple
+    progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    assert len(progress) == 10 and progress[-1].startswith("[100%]")
+    assert "global_step=5000" in progress[-1] and "epsilon=" in progress[-1]
+
+
+def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
+    result = interrupt_script(
+        "qlearning_tabular.py",
+        "--total-episodes",
+        "1000000000",
+        "--runs-dir",
+        str(tmp_path),
+        sig=signal.SIGINT,
+    )
+    assert result.returncode == 130
+    assert "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("interrupted at global_step=") and "keeps the logs" in line
+    (run_dir,) = tmp_path.iterdir()
+    assert str(run_dir) in line
+    returns = read_scalars(run_dir)["charts/episodic_return"]
+    assert len(returns) >= 11_000  # all the episodes of the first tenth of the run, and more

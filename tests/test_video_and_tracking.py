@@ -2,7 +2,6 @@
 
 import importlib
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -12,7 +11,13 @@ import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import (
+    assert_user_error,
+    read_scalars,
+    run_in_process,
+    run_script,
+    wandb_history,
+)
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
@@ -138,35 +143,32 @@ def test_a_classic_control_video_without_pygame_is_one_clear_line(tmp_path, monk
     assert_user_error(result, "--capture-video", "pygame")
 
 
-def test_track_offline_writes_a_wandb_run_with_the_scalars(tmp_path):
-    # a subprocess: wandb's TensorBoard sync patches the writer for the rest of the process
+TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
+               "dqn": ["--total-timesteps", "600", "--learning-starts", "100"]}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ALL_SCRIPTS)
+def test_track_offline_logs_the_run_once(name, tmp_path):
+    # a subprocess: wandb patches TensorBoard's writer for the rest of the process
     os.environ["WANDB_MODE"] = "offline"
     try:
         result = run_script(
-            "qlearning_tabular.py", "--total-episodes", "50", "--eval-episodes", "3", "--track",
+            f"{name}.py", *TRACK_SHORT[name], "--eval-episodes", "3", "--track",
             "--capture-video", "--video-episodes", "1", "--runs-dir", str(tmp_path),
         )  # fmt: skip
     finally:
         del os.environ["WANDB_MODE"]
     run_dir = result.summary["run_dir"]
+    # one event file in the whole run folder: W&B's folder holds no copy of it (a copy there
+    # was found again by W&B's watcher and copied again, 39 levels deep), so TensorBoard
+    # shows one run
+    assert len(list(Path(run_dir).rglob("*tfevents*"))) == 1
+    assert len(list(Path(tmp_path).rglob("*tfevents*"))) == 1
     (offline,) = [p for p in os.listdir(os.path.join(run_dir, "wandb")) if p.startswith("offline")]
     offline = os.path.join(run_dir, "wandb", offline)
     assert os.path.basename(run_dir) in Path(offline, "logs", "debug.log").read_text()
-    (records,) = Path(offline).glob("*.wandb")
-    data = records.read_bytes()
-
-    def history(key: str) -> list[float]:  # history items: key (field 2), value_json (field 16)
-        pattern = b"\x12" + bytes([len(key)]) + re.escape(key.encode()) + rb"\x82\x01(.)"
-        values = []
-        for match in re.finditer(pattern, data, re.DOTALL):
-            start = match.end()
-            values.append(float(data[start : start + match.group(1)[0]]))
-        return values
-
-    scalars = read_scalars(run_dir)
-    for tag in ["charts/episodic_return", "charts/regret", "eval/episodic_return"]:
-        synced = set(np.float32(history(tag)).tolist())  # in the history and the summary
-        logged = set(np.float32([value for _, value in scalars[tag]]).tolist())
-        # every value, but for a record or two split across the log's 32 KiB blocks
-        assert synced <= logged and len(logged - synced) <= 2, tag
+    history = wandb_history(offline)
+    for tag, logged in read_scalars(run_dir).items():
+        # each scalar once, as TensorBoard holds it
+        np.testing.assert_allclose(history[tag], [value for _, value in logged], rtol=1e-6)
     assert os.listdir(os.path.join(offline, "files", "media", "videos", "eval"))  # the MP4
