@@ -12,18 +12,20 @@ seconds.
     python benchmark.py --backend ray --ray-address ray://head:10001
 """
 
+import ast
+import contextlib
 import json
 import logging
 import math
 import os
 import re
 import shlex
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -35,6 +37,10 @@ ROOT = Path(__file__).resolve().parent
 NOT_ALGORITHMS = ("envs.py", "eval_stats.py", "benchmark.py", "decision_transformer_eval.py")
 # Flags the sweep sets on every run's command line: --extra-args must not set them again.
 SWEEP_FLAGS = ("--seed", "--env-id", "--runs-dir")
+SEED_MAX = 2**32 - 1  # NumPy's np.random.seed refuses anything outside [0, 2**32 - 1]
+# How long an interrupted run gets to write its logs after SIGTERM, before SIGKILL.
+GRACE_SECONDS = 5.0
+POLL_SECONDS = 0.05  # how often the local backend looks for finished runs
 
 
 @dataclass
@@ -109,16 +115,20 @@ def parse_args(argv: list[str]) -> Args:
 def script_problem(script: str) -> str | None:
     """Why `script` is not an algorithm script: a .py file of the repository root, with an
     `Args` dataclass, that prints a summary line (None when it is one)."""
+    if not script.strip():
+        return "an empty script name"
     path = ROOT / script
     if not path.is_file():
-        return f"no such script {script}"
+        guess = f"{script}.py"
+        hint = f"; did you mean {guess}?" if (ROOT / guess).is_file() else ""
+        return f"no such script {script}{hint}"
     text = path.read_text(errors="replace")
     if (
         path.resolve().parent != ROOT
         or path.suffix != ".py"
         or path.name in NOT_ALGORITHMS
         or not re.search(r"^class Args\b", text, re.M)
-        or '"summary ' not in text
+        or not re.search(r"""["']summary[ "']""", text)  # print("summary ..." or "summary", ...)
     ):
         return (
             f"{script} is not an algorithm script (a .py file of the repository root with an "
@@ -127,8 +137,59 @@ def script_problem(script: str) -> str | None:
     return None
 
 
+def script_flags(path: Path) -> set[str] | None:
+    """The long flags tyro gives the fields of a script's `@dataclass class Args`, read from its
+    source with `ast` (importing a script would cost seconds of torch import): `--some-name` for
+    field `some_name`, also `--no-some-name` for a bool, and `--help`. None where the source has
+    no such class or does not parse (the run then reports its own error)."""
+    try:
+        tree = ast.parse(path.read_text(errors="replace"))
+    except (OSError, SyntaxError, ValueError):
+        return None
+
+    def is_dataclass(decorator):
+        target = decorator.func if isinstance(decorator, ast.Call) else decorator
+        return ast.unparse(target) in ("dataclass", "dataclasses.dataclass")
+
+    def is_bool(annotation):
+        if isinstance(annotation, ast.Subscript) and ast.unparse(annotation.value).endswith(
+            "Annotated"
+        ):  # Annotated[bool, tyro.conf.arg(...)]
+            inner = annotation.slice
+            annotation = inner.elts[0] if isinstance(inner, ast.Tuple) else inner
+        return isinstance(annotation, ast.Name) and annotation.id == "bool"
+
+    for node in tree.body:
+        if not (
+            isinstance(node, ast.ClassDef)
+            and node.name == "Args"
+            and any(map(is_dataclass, node.decorator_list))
+        ):
+            continue
+        flags = {"--help"}
+        for field in node.body:
+            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name):
+                name = field.target.id.replace("_", "-")
+                flags.add(f"--{name}")
+                if is_bool(field.annotation):
+                    flags.add(f"--no-{name}")
+        return flags
+    return None
+
+
+def unknown_flags(script: str, extra: list[str]) -> list[str]:
+    """The flags of `extra` (as typed, without an attached `=value`) that `script` lacks."""
+    flags = script_flags(ROOT / script)
+    if flags is None:
+        return []
+    # tyro reads `--some_name` as `--some-name`; a value may be attached: `--flag=value`.
+    typed = [token.split("=", 1)[0] for token in extra if token.startswith("--") and token != "--"]
+    return [flag for flag in dict.fromkeys(typed) if flag.replace("_", "-") not in flags]
+
+
 def check_args(args: Args) -> None:
-    problems = [f"--scripts: {p}" for p in map(script_problem, args.scripts) if p]
+    script_problems = {script: script_problem(script) for script in args.scripts}
+    problems = [f"--scripts: {p}" for p in script_problems.values() if p]
     seeds = args.seeds or ()
     repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})
     problems += [
@@ -136,11 +197,16 @@ def check_args(args: Args) -> None:
         for bad, message in [
             (not args.scripts, "--scripts needs at least one script"),
             (not args.env_ids, "--env-ids needs at least one environment"),
+            (any(not env_id.strip() for env_id in args.env_ids),
+             "--env-ids: an environment id must not be empty"),
             (args.seeds is not None and not args.seeds, "--seeds needs at least one seed"),
-            (any(seed < 0 for seed in seeds), "--seeds must all be >= 0"),
+            (any(not 0 <= seed <= SEED_MAX for seed in seeds),
+             "--seeds must all be in [0, 2**32 - 1] (NumPy's seed range)"),
             (bool(repeated), f"--seeds: {', '.join(map(str, repeated))} given more than once"),
             (args.seeds is None and args.num_seeds < 1, "--num-seeds must be at least 1"),
             (args.start_seed < 0, "--start-seed must be >= 0"),
+            (args.seeds is None and args.start_seed + args.num_seeds - 1 > SEED_MAX,
+             "--start-seed + --num-seeds - 1 must be <= 2**32 - 1 (NumPy's seed range)"),
             (args.workers < 1, "--workers must be at least 1"),
             (args.stats_reps < 1, "--stats-reps must be at least 1"),
             (args.ray_address is not None and args.backend != "ray",
@@ -160,6 +226,19 @@ def check_args(args: Args) -> None:
                 f"--extra-args must not set {', '.join(sorted(owned))}: the sweep sets them for "
                 "every run (use --seeds/--num-seeds, --env-ids, --runs-dir)"
             )
+        # Before any run starts: otherwise every run of that script fails, after the others ran.
+        lacking = {
+            script: unknown_flags(script, extra)
+            for script, problem in script_problems.items()
+            if problem is None
+        }
+        lacking = [
+            f"{script} has no {'flag' if len(flags) == 1 else 'flags'} {', '.join(flags)}"
+            for script, flags in lacking.items()
+            if flags
+        ]
+        if lacking:
+            problems.append("--extra-args: " + "; ".join(lacking))
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
@@ -191,19 +270,107 @@ def plan(args: Args) -> list[Job]:
     ]  # fmt: skip
 
 
-def run_job(command: list[str], runs_dir: str, cwd: str) -> tuple[int, str]:
-    """Run one script to completion; return its exit status and its whole output."""
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM: stop the sweep. A BaseException, as KeyboardInterrupt is, so that no
+    `except Exception` (connect_ray's, say) mistakes it for a failure."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class Interrupts:
+    """SIGINT and SIGTERM as Interrupted in the main thread, once `catch` has been called.
+    Inside `held()` one is kept back until the block ends: a run being started is recorded
+    before the interrupt, so it is ended too, not left running."""
+
+    def __init__(self):
+        self.holding, self.held_signum = False, None
+
+    def catch(self) -> None:
+        for name in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(name, self.stop)
+
+    def stop(self, signum, frame):
+        # A second Ctrl-C must not cut short the ending of the runs that are going.
+        for name in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(name, signal.SIG_IGN)
+        if self.holding:
+            self.held_signum = signum
+            return
+        raise Interrupted(signum)
+
+    @contextlib.contextmanager
+    def held(self):
+        self.holding = True
+        try:
+            yield
+        finally:
+            self.holding = False
+        if self.held_signum is not None:
+            raise Interrupted(self.held_signum)
+
+
+INTERRUPTS = Interrupts()
+
+
+def start_run(command: list[str], runs_dir: str, cwd: str, output) -> subprocess.Popen:
+    """Start one script, its output (stdout and stderr) into the open file `output`."""
     env = dict(os.environ, OMP_NUM_THREADS="1")  # one core a run: runs go in parallel
-    result = subprocess.run(
+    return subprocess.Popen(
         [sys.executable, *command, "--runs-dir", runs_dir],
         cwd=cwd,
         env=env,
         stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
+        stdout=output,
         stderr=subprocess.STDOUT,
-        text=True,
+        # Its own process group: a Ctrl-C reaches the sweep alone, which ends each run with one
+        # SIGTERM to the group (helpers included) instead of the run seeing two signals.
+        start_new_session=os.name == "posix",
     )
-    return result.returncode, result.stdout
+
+
+def signal_run(process: subprocess.Popen, signum: int) -> None:
+    try:
+        if os.name == "posix":
+            os.killpg(process.pid, signum)  # the group outlives a leader that has exited
+        elif process.poll() is None:
+            process.terminate()  # Windows has no gentler signal for another process
+    except (ProcessLookupError, PermissionError):  # nothing left of it (macOS: EPERM)
+        pass
+
+
+def end_runs(processes: list[subprocess.Popen], grace: float = GRACE_SECONDS) -> None:
+    """SIGTERM to every run (the scripts write their logs and exit on it), SIGKILL to what is
+    left of each after `grace` seconds; returns when all have exited."""
+    for process in processes:
+        signal_run(process, signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for process in processes:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(max(0.0, deadline - time.monotonic()))
+    for process in processes:
+        signal_run(process, getattr(signal, "SIGKILL", signal.SIGTERM))
+        process.wait()
+
+
+def read_output(output) -> str:
+    output.seek(0)
+    return output.read().decode(errors="replace")
+
+
+def run_job(command: list[str], runs_dir: str, cwd: str) -> tuple[int, str]:
+    """Run one script to completion (a Ray task); return its exit status and its whole output.
+    Interrupted (a cancelled task gets KeyboardInterrupt), it ends the run first."""
+    with tempfile.TemporaryFile() as output:
+        process = start_run(command, runs_dir, cwd, output)
+        try:
+            while process.poll() is None:  # a sleep, unlike a wait, sees the interrupt at once
+                time.sleep(POLL_SECONDS)
+        except BaseException:
+            end_runs([process])
+            raise
+        return process.returncode, read_output(output)
 
 
 def parse_summary(output: str) -> dict[str, str] | None:
@@ -244,16 +411,28 @@ def receive_run_folder(files: dict[str, bytes], runs_dir: Path) -> str | None:
 
 
 def local_backend(jobs: list[Job], args: Args):
-    """Yield (job, exit status, output, run folder) as runs finish, `--workers` at a time."""
-    with ThreadPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(run_job, job.command, args.runs_dir, str(ROOT)): job for job in jobs}
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                returncode, output = future.result()
-                summary = parse_summary(output) if returncode == 0 else None
-                yield futures[future], returncode, output, summary and summary.get("run_dir")
+    """Yield (job, exit status, output, run folder) as runs finish, `--workers` at a time. Closed
+    early (an interrupt), it starts nothing more and ends the runs that are going."""
+    queue, running = list(jobs), {}  # process -> (job, its output file)
+    try:
+        while queue or running:
+            while queue and len(running) < args.workers:
+                with INTERRUPTS.held():
+                    job, output = queue.pop(0), tempfile.TemporaryFile()  # noqa: SIM115
+                    running[start_run(job.command, args.runs_dir, str(ROOT), output)] = job, output
+            finished = [process for process in running if process.poll() is not None]
+            if not finished:
+                time.sleep(POLL_SECONDS)
+            for process in finished:
+                job, output = running.pop(process)
+                with output:
+                    text = read_output(output)
+                summary = parse_summary(text) if process.returncode == 0 else None
+                yield job, process.returncode, text, summary and summary.get("run_dir")
+    finally:
+        end_runs(list(running))
+        for _, output in running.values():
+            output.close()
 
 
 def ray_excludes(runs_dir: str, root: Path = ROOT) -> list[str]:
@@ -316,6 +495,7 @@ def ray_backend(jobs: list[Job], args: Args):
     """Yield (job, exit status, output, run folder) as Ray tasks finish (after connect_ray)."""
     import ray
 
+    pending = []
     try:
         task = ray.remote(num_cpus=1)(run_remote)
         refs = {task.remote(job.command): job for job in jobs}
@@ -326,6 +506,12 @@ def ray_backend(jobs: list[Job], args: Args):
             run_dir = receive_run_folder(files, Path(args.runs_dir)) if returncode == 0 else None
             yield refs[done[0]], returncode, output, run_dir
     finally:
+        # Closed early: a queued task never starts, a running one gets KeyboardInterrupt, on
+        # which its run_job ends the run; give them that long before Ray goes down.
+        for ref in pending:
+            ray.cancel(ref)
+        if pending:
+            ray.wait(pending, num_returns=len(pending), timeout=GRACE_SECONDS + 2)
         ray.shutdown()
 
 
@@ -382,54 +568,77 @@ if __name__ == "__main__":
             print(shlex.join(["python", *job.command, "--runs-dir", args.runs_dir]))
         raise SystemExit(0)
     check_runs_dir(args.runs_dir)
-    if args.backend == "ray":
-        connect_ray(args)  # before the sweep folder: a failed start leaves nothing behind
-    backend = local_backend if args.backend == "local" else ray_backend
+    sys.stdout.reconfigure(line_buffering=True)  # progress as it happens, also through a pipe
+    INTERRUPTS.catch()
+    sweep_dir, finished, failures = None, 0, []
+    try:
+        if args.backend == "ray":
+            connect_ray(args)  # before the sweep folder: a failed start leaves nothing behind
+            INTERRUPTS.catch()  # ray.init installs its own SIGTERM handler
+        backend = local_backend if args.backend == "local" else ray_backend
 
-    sweep_dir = Path(args.runs_dir) / f"_benchmark__{int(time.time())}"
-    while sweep_dir.exists():
-        sweep_dir = sweep_dir.with_name(sweep_dir.name + "_")
-    (sweep_dir / "logs").mkdir(parents=True)
-    print(f"{len(jobs)} runs, {args.backend} backend; logs in {sweep_dir / 'logs'}")
+        sweep_dir = Path(args.runs_dir) / f"_benchmark__{int(time.time())}"
+        while sweep_dir.exists():
+            sweep_dir = sweep_dir.with_name(sweep_dir.name + "_")
+        (sweep_dir / "logs").mkdir(parents=True)
+        print(f"{len(jobs)} runs, {args.backend} backend; logs in {sweep_dir / 'logs'}")
 
-    started = time.perf_counter()
-    run_dirs, failures, summaries = [], [], {}
-    for finished, (job, returncode, output, run_dir) in enumerate(backend(jobs, args), start=1):
-        log = sweep_dir / "logs" / f"{job.name}.log"
-        log.write_text(output)
-        if returncode == 0 and run_dir:
-            run_dirs.append(run_dir)
-            key = (job.env_id, Path(job.script).stem)
-            summaries.setdefault(key, []).append(parse_summary(output))
-            status = "ok    "
+        started = time.perf_counter()
+        run_dirs, summaries = [], {}
+        # closing: an interrupt between two results still ends the backend's runs
+        with contextlib.closing(backend(jobs, args)) as results:
+            for job, returncode, output, run_dir in results:
+                log = sweep_dir / "logs" / f"{job.name}.log"
+                log.write_text(output)
+                finished += 1
+                if returncode == 0 and run_dir:
+                    run_dirs.append(run_dir)
+                    key = (job.env_id, Path(job.script).stem)
+                    summaries.setdefault(key, []).append(parse_summary(output))
+                    status = "ok    "
+                else:
+                    failures.append((job, returncode, log, output))
+                    status = "FAILED"
+                elapsed = time.perf_counter() - started
+                eta = elapsed / finished * (len(jobs) - finished)
+                print(
+                    f"[{finished}/{len(jobs)}] {status} {job.name}  {elapsed:.0f} s, "
+                    f"ETA {eta:.0f} s"
+                )
+
+        if run_dirs:
+            stats_dir, stats_log = sweep_dir / "stats", sweep_dir / "eval_stats.log"
+            command = [
+                "eval_stats.py",
+                *run_dirs,
+                "--out",
+                str(stats_dir),
+                "--reps",
+                str(args.stats_reps),
+            ]
+            result = subprocess.run(
+                [sys.executable, *command], cwd=ROOT, capture_output=True, text=True
+            )
+            stats_log.write_text(result.stdout + result.stderr)
+            if result.returncode == 0:
+                stats = json.loads((stats_dir / "stats.json").read_text())
+                print("\n" + head_to_head(stats, summaries))
+                print(f"\nstatistics and plots: {stats_dir}; eval_stats output: {stats_log}")
+            else:
+                job = Job("-", "eval_stats.py", -1, command)
+                failures.append((job, result.returncode, stats_log, result.stdout + result.stderr))
+    except Interrupted as stop:
+        if sweep_dir is None:
+            print("interrupted before any run started", file=sys.stderr)
         else:
-            failures.append((job, returncode, log, output))
-            status = "FAILED"
-        elapsed = time.perf_counter() - started
-        eta = elapsed / finished * (len(jobs) - finished)
-        print(f"[{finished}/{len(jobs)}] {status} {job.name}  {elapsed:.0f} s, ETA {eta:.0f} s")
-
-    if run_dirs:
-        stats_dir, stats_log = sweep_dir / "stats", sweep_dir / "eval_stats.log"
-        command = [
-            "eval_stats.py",
-            *run_dirs,
-            "--out",
-            str(stats_dir),
-            "--reps",
-            str(args.stats_reps),
-        ]
-        result = subprocess.run(
-            [sys.executable, *command], cwd=ROOT, capture_output=True, text=True
-        )
-        stats_log.write_text(result.stdout + result.stderr)
-        if result.returncode == 0:
-            stats = json.loads((stats_dir / "stats.json").read_text())
-            print("\n" + head_to_head(stats, summaries))
-            print(f"\nstatistics and plots: {stats_dir}; eval_stats output: {stats_log}")
-        else:
-            job = Job("-", "eval_stats.py", -1, command)
-            failures.append((job, result.returncode, stats_log, result.stdout + result.stderr))
+            failed = sum(job.script != "eval_stats.py" for job, *_ in failures)
+            print(
+                f"interrupted: {finished} of {len(jobs)} runs finished"
+                + (f" ({failed} of them failed)" if failed else "")
+                + f"; their logs are in {sweep_dir / 'logs'}",
+                file=sys.stderr,
+            )
+        raise SystemExit(128 + stop.signum) from None
     for job, returncode, log, output in failures:
         tail = "\n    ".join(output.strip().splitlines()[-5:])
         status = f"exit {returncode}" if returncode else "exit 0 without a summary line"

@@ -10,11 +10,15 @@ one or several target returns, reporting the D4RL normalised score with IQM and 
 interval. `--capture-video` records the first closed-loop episodes; `--track` logs to W&B.
 """
 
+import atexit
 import io
 import math
 import os
 import pickle
 import random
+import re
+import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -105,6 +109,7 @@ BOOTSTRAP_SAMPLES = 5000
 TENSORBOARD_VIDEO_FPS = 25
 # The joint whose predicted and recorded torque are plotted (Hopper: 0 thigh, 1 leg, 2 foot).
 PLOT_JOINT = 0
+SEED_MAX = 2**32 - 1  # np.random.seed refuses anything outside [0, 2**32 - 1]
 
 
 def normalized_score(episode_return):
@@ -127,7 +132,13 @@ def check_args(args):
         for bad, message in [
             (not args.env_id.startswith("Hopper-"),
              f"--env-id must be a Hopper version, got {args.env_id}"),
-            (args.seed < 0, "--seed must be >= 0"),
+            # it names the run folder even without --closed-loop
+            (args.env_id.startswith("Hopper-") and args.env_id not in gym.registry,
+             f"--env-id {args.env_id} is not a registered Gymnasium environment"),
+            (re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name) is None
+             or "__" in args.exp_name,
+             '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")'),
+            (not 0 <= args.seed <= SEED_MAX, "--seed must be in [0, 2**32 - 1]"),
             (args.context < 1, "--context must be at least 1"),
             (args.return_scale <= 0, "--return-scale must be > 0"),
             (args.horizon < 1, "--horizon must be at least 1"),
@@ -289,7 +300,7 @@ def load_dataset(name, repo_id, cache_dir=None):
 
 def check_dataset(trajectories, state_dim, act_dim):
     """SystemExit unless every trajectory has observations (T, state_dim), actions (T, act_dim)
-    and rewards (T,) as the model expects."""
+    and rewards (T,) as the model expects, all finite numbers."""
     for i, traj in enumerate(trajectories):
         if not isinstance(traj, dict) or not {"observations", "actions", "rewards"} <= traj.keys():
             raise SystemExit(
@@ -303,6 +314,37 @@ def check_dataset(trajectories, state_dim, act_dim):
                 f"{length} rewards; the model expects ({length}, {state_dim}) states and "
                 f"({length}, {act_dim}) actions: dataset and checkpoint do not match"
             )
+        for field in ("observations", "actions", "rewards"):
+            try:
+                values = np.asarray(traj[field], dtype=np.float64).reshape(length, -1)
+            except (TypeError, ValueError):
+                raise SystemExit(f"error: trajectory {i}: its {field} are not numbers") from None
+            bad = np.argwhere(~np.isfinite(values))
+            if bad.size:  # nan or inf would pass through every statistic, into the plots
+                step, column = bad[0]
+                more = f" ({len(bad) - 1} more not finite)" if len(bad) > 1 else ""
+                raise SystemExit(
+                    f"error: trajectory {i}: its {field} hold {values[step, column]} at step "
+                    f"{step}{more}; the data must be finite numbers"
+                )
+
+
+def check_env(env_id, state_dim, act_dim):
+    """SystemExit unless `env_id` can be made (MuJoCo present) with the model's observation
+    and action shapes: checked before the run folder is made."""
+    try:
+        with warnings.catch_warnings():  # an old version's deprecation: the error says enough
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)
+    except Exception as e:  # an old version needing mujoco-py, MuJoCo missing
+        raise SystemExit(f"error: --env-id {env_id} cannot be made here: {describe(e)}") from None
+    obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    env.close()
+    if obs_shape != (state_dim,) or act_shape != (act_dim,):
+        raise SystemExit(
+            f"error: {env_id} has observations {obs_shape} and actions {act_shape}, "
+            f"the model expects ({state_dim},) and ({act_dim},)"
+        )
 
 
 def dataset_summary(trajectories):
@@ -646,6 +688,16 @@ def fmt(x):
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    stage, run_dir, writer = "the loading of the model and data", None, None
+
+    def stop(signum, frame):  # Ctrl-C or a kill: say where it stopped; the exit writes the logs
+        # Not writer.flush() here: the signal may come while the writer holds its own lock.
+        kept = f"{run_dir} keeps the logs written so far" if run_dir else "nothing was written"
+        print(f"interrupted at {stage}: {kept}", file=sys.stderr)
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
     if args.capture_video:
         check_can_record()  # sets MUJOCO_GL before MuJoCo is first imported
     if args.track:
@@ -667,7 +719,13 @@ if __name__ == "__main__":
     model = load_model(args.model, args.cache_dir).to(device).eval()
     cfg = model.config
     trajectories = load_dataset(args.dataset, args.dataset_repo, args.cache_dir)
+    # Every check that can fail comes before the run folder: a refused run leaves nothing.
     check_dataset(trajectories, cfg.state_dim, cfg.act_dim)
+    returns = np.array([np.sum(t["rewards"]) for t in trajectories])
+    lengths = np.array([np.asarray(t["rewards"]).size for t in trajectories])
+    best, low = select_trajectories(returns, lengths, args.low_min_length)
+    if args.closed_loop:
+        check_env(args.env_id, cfg.state_dim, cfg.act_dim)
     # Part of loading: the first forward pays one-off allocations and kernel set-up.
     predict_actions(
         model,
@@ -695,21 +753,30 @@ if __name__ == "__main__":
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     if args.track:
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
-            config=vars(args),
-            name=os.path.basename(run_dir),
-            dir=run_dir,
-            save_code=True,
-        )
+        # Before the SummaryWriter: every scalar goes to W&B too. Not sync_tensorboard=True:
+        # it also copies each event file into W&B's folder inside run_dir, where its watcher
+        # finds the copy and copies it again, level after level, each scalar logged each time.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
+        try:
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                config=vars(args),
+                name=os.path.basename(run_dir),
+                dir=run_dir,
+                save_code=True,
+            )
+        except Exception as e:  # not logged in, no network: the folder holds nothing yet
+            shutil.rmtree(run_dir, ignore_errors=True)
+            raise SystemExit(f"error: --track: W&B did not start: {describe(e)}") from None
     writer = SummaryWriter(run_dir)
+    atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
 
+    stage = "the dataset statistics"
     stats = dataset_summary(trajectories)
     print(f"dataset {args.dataset}: " + " ".join(f"{k}={fmt(v)}" for k, v in stats.items()))
     writer.add_text(
@@ -719,9 +786,6 @@ if __name__ == "__main__":
     for key, value in stats.items():
         writer.add_scalar(f"dataset/{key}", value, 0)
     state_mean, state_std = state_stats(trajectories)
-    returns = np.array([np.sum(t["rewards"]) for t in trajectories])
-    lengths = np.array([np.asarray(t["rewards"]).size for t in trajectories])
-    best, low = select_trajectories(returns, lengths, args.low_min_length)
 
     def inputs_of(i):
         return trajectory_inputs(
@@ -729,6 +793,7 @@ if __name__ == "__main__":
         )
 
     # Open loop, the reference protocol: the best and the low trajectory.
+    stage = "the open loop"
     start = time.perf_counter()
     protocol = [inputs_of(best), inputs_of(low)]
     predicted = open_loop_predict(model, protocol, args.context)
@@ -763,6 +828,7 @@ if __name__ == "__main__":
 
     rng = np.random.default_rng(args.seed)
     if args.all_trajectories:
+        stage = "the open loop over all trajectories"
         start = time.perf_counter()
         everything = [inputs_of(i) for i in range(len(trajectories))]
         predicted_all = open_loop_predict(model, everything, args.context)
@@ -788,13 +854,8 @@ if __name__ == "__main__":
         envs = make_envs(
             args.env_id, args.episodes, args.max_episode_steps, video_dir, args.video_episodes
         )
-        obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-        if obs_shape != (cfg.state_dim,) or act_shape != (cfg.act_dim,):
-            raise SystemExit(
-                f"error: {args.env_id} has observations {obs_shape} and actions {act_shape}, "
-                f"the model expects ({cfg.state_dim},) and ({cfg.act_dim},)"
-            )
         for k, target in enumerate(args.target_return):
+            stage = f"the closed loop, target return {target:g}"
             start = time.perf_counter()
             out = rollout(
                 model,
@@ -856,6 +917,7 @@ if __name__ == "__main__":
                     print(f"{len(videos)} videos of target {target:.0f} in {video_dir}")
         envs.close()
 
+    stage = "the returns plot"
     fig = plot_returns(returns, marks, os.path.join(run_dir, "dataset_returns.png"))
     writer.add_figure("dataset/returns", fig, 0)
     writer.close()

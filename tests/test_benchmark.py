@@ -3,7 +3,11 @@
 import dataclasses
 import os
 import re
+import signal
+import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -53,11 +57,18 @@ BAD_ARGS = [
     (["--scripts", "README.md"], "README.md is not an algorithm script"),
     (["--scripts", "tests/test_benchmark.py"], "is not an algorithm script"),
     (["--scripts", "nope.py"], "--scripts: no such script nope.py"),
+    (["--scripts", "a2c"], "--scripts: no such script a2c; did you mean a2c.py?"),
+    (["--scripts", ""], "--scripts: an empty script name"),
     (["--scripts"], "--scripts needs at least one script"),
+    (["--env-ids", ""], "--env-ids: an environment id must not be empty"),
+    (["--env-ids", "WindyGrid-v0", " "], "--env-ids: an environment id must not be empty"),
     (["--seeds"], "--seeds needs at least one seed"),
     (["--seeds", "3", "1", "3"], "--seeds: 3 given more than once"),
-    (["--seeds", "-1"], "--seeds must all be >= 0"),
+    (["--seeds", "-1"], "--seeds must all be in [0, 2**32 - 1]"),
+    (["--seeds", "0", str(2**32)], "--seeds must all be in [0, 2**32 - 1]"),
     (["--start-seed", "-2"], "--start-seed must be >= 0"),
+    (["--start-seed", str(2**32 - 2), "--num-seeds", "3"],
+     "--start-seed + --num-seeds - 1 must be <= 2**32 - 1"),
     (["--num-seeds", "0"], "--num-seeds must be at least 1"),
     (["--extra-args=--seed 5 --total-episodes 30"], "--extra-args must not set --seed"),
     (["--extra-args=--seed=5"], "--extra-args must not set --seed"),
@@ -65,9 +76,15 @@ BAD_ARGS = [
     (["--extra-args=--env_id=CartPole-v1"], "--extra-args must not set --env-id"),
     (["--extra-args=--runs-dir elsewhere"], "--extra-args must not set --runs-dir"),
     (["--extra-args=--exp-name 'unclosed"], "--extra-args: No closing quotation"),
+    (["--scripts", "a2c.py", "--extra-args=--total-episodes 5 --no-such-flag 3"],
+     "--extra-args: a2c.py has no flag --no-such-flag"),
+    (["--scripts", "qlearning_tabular.py", "reinforce.py", "--extra-args=--start-e=0.5"],
+     "--extra-args: reinforce.py has no flag --start-e"),
+    (["--scripts", "a2c.py", "--extra-args=--no-total-episodes --lr 1"],
+     "--extra-args: a2c.py has no flags --no-total-episodes, --lr"),
     (["--workers", "0"], "--workers must be at least 1"),
     (["--ray-address", "ray://head:10001"], "--ray-address needs --backend ray"),
-]
+]  # fmt: skip
 
 
 @pytest.mark.parametrize(("argv", "message"), BAD_ARGS)
@@ -76,6 +93,59 @@ def test_bad_arguments_are_one_error_line(argv, message):
         benchmark.check_args(tyro.cli(benchmark.Args, args=argv))
     text = str(exit_info.value)
     assert text.startswith("error: ") and "\n" not in text and message in text
+
+
+def test_good_seeds_and_flags_pass():
+    for argv in [
+        ["--seeds", "0", str(2**32 - 1)],
+        ["--start-seed", str(2**32 - 3), "--num-seeds", "3"],
+        # the real flags of both scripts, as tyro takes them: `_` for `-`, `=value`, --no-*
+        ["--scripts", "qlearning_tabular.py", "reinforce.py",
+         "--extra-args=--total_episodes=30 --no-track --capture-video --exp-name x --help"],
+    ]:  # fmt: skip
+        benchmark.check_args(tyro.cli(benchmark.Args, args=argv))
+
+
+def test_script_flags_come_from_the_source_of_args(tmp_path):
+    source = tmp_path / "algo.py"
+    source.write_text(
+        "import dataclasses\nfrom typing import Annotated\nimport tyro\nimport torch\n\n"
+        "class Other:\n    hidden: int = 1\n\n"
+        "@dataclasses.dataclass(frozen=True)\nclass Args:\n"
+        '    exp_name: str = "algo"\n    """doc"""\n'
+        "    capture_video: bool = False\n"
+        "    cuda: Annotated[bool, tyro.conf.arg(help='x')] = True\n"
+        "    max_episode_steps: Annotated[int | None, tyro.conf.arg(metavar='INT')] = None\n"
+        "    LIMIT = 3\n"
+        "    def method(self) -> int:\n        local: int = 1\n        return local\n"
+    )
+    assert benchmark.script_flags(source) == {
+        "--help", "--exp-name", "--capture-video", "--no-capture-video", "--cuda", "--no-cuda",
+        "--max-episode-steps",
+    }  # fmt: skip
+    source.write_text("class Args:\n    seed: int = 1\n")  # not a dataclass: no flags known
+    assert benchmark.script_flags(source) is None
+    source.write_text("def broken(:\n")
+    assert benchmark.script_flags(source) is None
+    # The conventions of every algorithm script: found without importing one.
+    for script in benchmark.Args().scripts:
+        flags = benchmark.script_flags(ROOT / script)
+        assert {"--seed", "--env-id", "--runs-dir", "--track", "--no-track"} <= flags, script
+
+
+def test_an_unknown_extra_flag_stops_before_any_run(tmp_path):
+    runs = tmp_path / "runs"
+    result = run_script(
+        "benchmark.py", "--scripts", "qlearning_tabular.py", "reinforce.py",
+        "--extra-args", "--total-episodes 30 --made-up-flag=2", "--runs-dir", str(runs),
+        check=False,
+    )  # fmt: skip
+    assert_user_error(
+        result,
+        "error: --extra-args: qlearning_tabular.py has no flag --made-up-flag; "
+        "reinforce.py has no flag --made-up-flag",
+    )
+    assert not runs.exists()
 
 
 def test_extra_args_with_a_space(tmp_path):
@@ -249,18 +319,121 @@ def test_small_local_sweep(local_sweep):
 
 
 def test_a_failing_run_does_not_stop_the_others(tmp_path):
-    # --start-e is a Q-learning flag: reinforce.py rejects it, qlearning_tabular.py runs.
+    # Tabular Q-learning refuses CartPole's continuous observations; REINFORCE runs on it.
     result = run_script(
         "benchmark.py", "--scripts", "qlearning_tabular.py", "reinforce.py", "--num-seeds", "1",
-        f"--extra-args={TINY} --start-e 0.5", "--runs-dir", str(tmp_path), "--stats-reps", "100",
-        check=False,
+        "--env-ids", "CartPole-v1", f"--extra-args={TINY}", "--runs-dir", str(tmp_path),
+        "--stats-reps", "100", check=False,
     )  # fmt: skip
-    assert result.returncode != 0
-    assert set(completed_runs(tmp_path)) == {"WindyGrid-v0__qlearning_tabular__0"}
-    assert "FAILED (exit 2): python reinforce.py --env-id WindyGrid-v0 --seed 0" in result.stdout
-    assert "--start-e" in result.stdout.split("FAILED (exit 2)")[-1]  # the log's tail
-    assert "| WindyGrid-v0 | qlearning_tabular | 1 |" in result.stdout
+    assert result.returncode == 1
+    assert set(completed_runs(tmp_path)) == {"CartPole-v1__reinforce__0"}
+    failed = "FAILED (exit 1): python qlearning_tabular.py --env-id CartPole-v1 --seed 0"
+    assert failed in result.stdout
+    assert "error:" in result.stdout.split(failed)[-1]  # the log's tail
+    assert "| CartPole-v1 | reinforce | 1 |" in result.stdout
     assert "1 of 2 runs finished" in result.stdout
+
+
+def alive(pid: int) -> bool:
+    """Whether a process runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below `pid`, from /proc (Linux)."""
+    children = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    found, todo = set(), [pid]
+    while todo:
+        below = children.get(todo.pop(), [])
+        found.update(below)
+        todo.extend(below)
+    return {p for p in found if alive(p)}
+
+
+needs_proc = pytest.mark.skipif(
+    not Path("/proc/self/stat").exists(), reason="reads the process tree from /proc (Linux)"
+)
+
+
+@needs_proc
+def test_end_runs_gives_a_grace_then_kills_what_is_left(tmp_path):
+    # One run exits on SIGTERM, writing a file first; the other ignores SIGTERM and has a helper
+    # process (which inherits that): SIGKILL after the grace ends both, helper included.
+    polite = (
+        "import signal, sys, time\n"
+        "def stop(signum, frame):\n"
+        "    open(sys.argv[-1] + '/polite.txt', 'w').write('logs')\n"
+        "    raise SystemExit(128 + signum)\n"
+        "signal.signal(signal.SIGTERM, stop)\nprint('ready', flush=True)\ntime.sleep(60)\n"
+    )
+    stubborn = (
+        "import signal, subprocess, sys, time\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "helper = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+        "print('ready', helper.pid, flush=True)\ntime.sleep(60)\n"
+    )
+    with tempfile.TemporaryFile() as out1, tempfile.TemporaryFile() as out2:
+        runs = [
+            benchmark.start_run(["-c", code], str(tmp_path), str(tmp_path), output)
+            for code, output in [(polite, out1), (stubborn, out2)]
+        ]
+        deadline = time.monotonic() + 30
+        while not all(benchmark.read_output(o).startswith("ready") for o in (out1, out2)):
+            assert time.monotonic() < deadline, "the test processes did not start"
+            time.sleep(0.05)
+        helper = int(benchmark.read_output(out2).split()[1])
+        assert alive(helper)
+        started = time.monotonic()
+        benchmark.end_runs(runs, grace=1.0)
+        seconds = time.monotonic() - started
+    assert runs[0].returncode == 128 + signal.SIGTERM
+    assert (tmp_path / "polite.txt").read_text() == "logs"
+    assert runs[1].returncode == -signal.SIGKILL
+    assert 1.0 <= seconds < 10
+    time.sleep(0.2)  # the helper's parent is gone; whoever adopts it reaps it
+    assert not alive(helper)
+
+
+@needs_proc
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_stops_the_sweep(tmp_path, sig):
+    runs = tmp_path / "runs"
+    sweep = subprocess.Popen(
+        [sys.executable, "benchmark.py", "--scripts", "qlearning_tabular.py", "--seeds", "0", "1",
+         "2", "3", "--workers", "1", f"--extra-args={TINY}", "--runs-dir", str(runs)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )  # fmt: skip
+    for line in sweep.stdout:
+        if line.startswith("[1/4]"):
+            break
+    # Signal the sweep alone (not its process group) while its second run is going.
+    deadline = time.monotonic() + 30
+    while not (running := descendants(sweep.pid)):
+        assert time.monotonic() < deadline and sweep.poll() is None, "no second run started"
+        time.sleep(0.01)
+    os.kill(sweep.pid, sig)
+    stdout, stderr = sweep.communicate(timeout=60)
+    assert sweep.returncode == 128 + sig
+    (sweep_dir,) = runs.glob("_benchmark__*")
+    logs = sweep_dir / "logs"
+    assert stderr.strip() == f"interrupted: 1 of 4 runs finished; their logs are in {logs}"
+    assert "Traceback" not in stdout and "[2/4]" not in stdout
+    assert [p.name for p in logs.iterdir()] == ["WindyGrid-v0__qlearning_tabular__0.log"]
+    assert "summary " in (logs / "WindyGrid-v0__qlearning_tabular__0.log").read_text()
+    # The finished run and perhaps the interrupted one: no queued run started.
+    assert "WindyGrid-v0__qlearning_tabular__0" in completed_runs(runs)
+    assert set(completed_runs(runs)) <= {f"WindyGrid-v0__qlearning_tabular__{s}" for s in (0, 1)}
+    assert not any(map(alive, running))
 
 
 def test_missing_ray_says_how_to_install(tmp_path):

@@ -1,8 +1,12 @@
 import dataclasses
+import json
 import os
 import pickle
 import re
 import shutil
+import signal
+import struct
+import subprocess
 import sys
 from pathlib import Path
 
@@ -12,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, read_scalars, run_script
+from scripttools import ROOT, assert_user_error, read_scalars, run_in_process, run_script
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
 from transformers.utils import logging as transformers_logging
@@ -297,8 +301,74 @@ def test_load_errors(local, trajectories, tmp_path):
         check_dataset([{"observations": np.zeros((5, 11))}], 11, 3)
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("rewards", np.nan, "trajectory 2: its rewards hold nan at step 7 (1 more not finite);"),
+        (
+            "observations",
+            np.inf,
+            "trajectory 2: its observations hold inf at step 7 (21 more not finite);",
+        ),
+        ("actions", -np.inf, "trajectory 2: its actions hold -inf at step 7 (5 more not finite);"),
+    ],
+    ids=["nan-rewards", "inf-observations", "inf-actions"],
+)
+def test_non_finite_data_is_one_error_line(trajectories, field, value, message):
+    bad = [dict(t) for t in trajectories]
+    bad[2][field] = bad[2][field].copy()
+    bad[2][field][7:9] = value  # two bad steps: the first is named
+    with pytest.raises(SystemExit) as exit_info:
+        check_dataset(bad, 11, 3)
+    text = str(exit_info.value)
+    assert text.startswith(f"error: {message}") and "\n" not in text
+    strings = [dict(t) for t in trajectories]
+    strings[0]["rewards"] = np.array(["a"] * LENGTHS[0], dtype=object)
+    with pytest.raises(SystemExit, match="^error: trajectory 0: its rewards are not numbers$"):
+        check_dataset(strings, 11, 3)
+
+
+def test_refused_data_leaves_no_run_folder(local, trajectories, tmp_path):
+    # Found only after the run folder was made, these ended in a traceback (nan: matplotlib's)
+    # or in one line, each leaving a run folder behind.
+    bad = [dict(t) for t in trajectories]
+    bad[1]["rewards"] = np.where(np.arange(LENGTHS[1]) == 3, np.nan, bad[1]["rewards"])
+    with open(tmp_path / "nan.pkl", "wb") as f:
+        pickle.dump(bad, f)
+    runs = tmp_path / "runs"
+    for flags, fragment in [
+        (["--dataset", str(tmp_path / "nan.pkl")], "trajectory 1: its rewards hold nan at step 3"),
+        (["--dataset", local["dataset"], "--low-min-length", "500"],
+         "no trajectory is longer than --low-min-length 500 steps (longest: 200)"),
+    ]:  # fmt: skip
+        result = run_in_process(
+            SCRIPT, "--model", local["model"], *flags, "--runs-dir", str(runs), check=False
+        )
+        assert_user_error(result, fragment)
+        assert not runs.exists()
+
+
+def test_an_escaping_exp_name_writes_nothing(local, tmp_path):
+    runs = tmp_path / "a" / "b"
+    result = run_in_process(
+        SCRIPT, *("--model", local["model"], "--dataset", local["dataset"]),
+        *("--exp-name", "../../escape", "--runs-dir", str(runs)), check=False,
+    )  # fmt: skip
+    assert_user_error(result, "--exp-name must be one plain folder name")
+    assert not os.listdir(tmp_path)
+
+
+EXP_NAME = '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")'
 BAD_ARGS = [
-    (["--seed", "-1"], "--seed must be >= 0"),
+    (["--seed", "-1"], "--seed must be in [0, 2**32 - 1]"),
+    (["--seed", "4294967296"], "--seed must be in [0, 2**32 - 1]"),
+    (["--exp-name", "../../escape"], EXP_NAME),
+    (["--exp-name", "a/b"], EXP_NAME),
+    (["--exp-name", "x__1__2"], EXP_NAME),
+    (["--exp-name", ""], EXP_NAME),
+    (["--exp-name", ".hidden"], EXP_NAME),
+    (["--exp-name", "dt run"], EXP_NAME),
+    (["--env-id", "Hopper-v99"], "--env-id Hopper-v99 is not a registered Gymnasium environment"),
     (["--return-scale", "nan"], "--return-scale must be a finite number"),
     (["--target-return", "3600", "inf"], "--target-return must be a finite number"),
     (["--return-scale", "0"], "--return-scale must be > 0"),
@@ -318,6 +388,12 @@ def test_bad_arguments_are_one_error_line(argv, message):
         check_args(tyro.cli(Args, args=argv))
     text = str(exit_info.value)
     assert text.startswith("error: ") and "\n" not in text and message in text
+
+
+def test_good_arguments_pass():
+    for argv in [[], ["--seed", "4294967295"], ["--seed", "0"], ["--exp-name", "dt-v2.1_b"],
+                 ["--env-id", "Hopper-v4"]]:  # fmt: skip
+        check_args(tyro.cli(Args, args=argv))
 
 
 def test_what_counts_as_a_local_path(tmp_path, monkeypatch):
@@ -456,13 +532,37 @@ def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
     assert {"dataset/text_summary", "hyperparameters/text_summary"} <= set(events.Tags()["tensors"])
 
 
-def wandb_history(records: bytes, key: str) -> list[float]:
-    """Values of `key` in an offline W&B run's records: history items hold the key (protobuf
-    field 2) and the value as JSON (field 16)."""
-    pattern = b"\x12" + bytes([len(key)]) + re.escape(key.encode()) + rb"\x82\x01(.)"
+def wandb_records(path):
+    """The records of an offline W&B run's `.wandb` file: after a 7-byte header, LevelDB-log
+    chunks (crc32c, length, type: 1 full, 2 first, 3 middle, 4 last) in 32 KiB blocks, each
+    record a `Record` protobuf."""
+    from wandb.proto.wandb_internal_pb2 import Record
+
+    data, block, pos, parts = Path(path).read_bytes(), 32768, 7, []
+    assert data[:4] == b":W&B"
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:  # a block's tail too short for a header is padding
+            pos += block - pos % block
+            continue
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+        parts.append(data[pos + 7 : pos + 7 + length])
+        pos += 7 + length
+        if kind in (1, 4):
+            record = Record()
+            record.ParseFromString(b"".join(parts))
+            parts = []
+            yield record
+
+
+def wandb_history(path, key: str) -> list[float]:
+    """Values of `key` in the history rows of an offline W&B run (its summary records repeat
+    the latest value of each key: those are not counted)."""
     return [
-        float(records[m.end() : m.end() + m.group(1)[0]])
-        for m in re.finditer(pattern, records, re.DOTALL)
+        json.loads(item.value_json)
+        for record in wandb_records(path)
+        if record.WhichOneof("record_type") == "history"
+        for item in record.history.item
+        if (item.key or "/".join(item.nested_key)) == key
     ]
 
 
@@ -503,9 +603,18 @@ def test_capture_video_and_track_change_no_logged_number(local, tmp_path, monkey
     (offline,) = Path(run_dir, "wandb").glob("offline-run-*")
     assert os.path.basename(run_dir) in (offline / "logs" / "debug.log").read_text()
     (records,) = offline.glob("*.wandb")
-    synced = wandb_history(records.read_bytes(), "eval/episodic_return")
-    logged = [v for _, v in scalars[1]["eval/episodic_return"]]
-    assert set(np.float32(synced).tolist()) == set(np.float32(logged).tolist())
+    # W&B reads the run's one event file and keeps no copy of it: with sync_tensorboard=True
+    # it copied each event file into its own folder inside the run folder, where its watcher
+    # found the copy and copied that too, every scalar logged once per copy.
+    assert [p.name for p in Path(run_dir).rglob("*tfevents*")] == [
+        p.name for p in Path(run_dir).glob("events.out.tfevents.*")
+    ]
+    assert len(list(Path(run_dir).rglob("*tfevents*"))) == 1
+    (watched,) = [r.tbrecord for r in wandb_records(records) if r.HasField("tbrecord")]
+    assert watched.log_dir == run_dir and not watched.save
+    for tag, values in scalars[1].items():  # each scalar once, none lost
+        synced = np.sort(np.float32(wandb_history(records, tag)))
+        np.testing.assert_array_equal(synced, np.sort(np.float32([v for _, v in values])), tag)
     assert len(os.listdir(offline / "files" / "media" / "videos" / "eval")) == 2  # the MP4s
 
 
@@ -525,3 +634,45 @@ def test_capture_video_and_track_missing_pieces_are_one_line(tmp_path, monkeypat
     result = run_script(SCRIPT, "--track", "--runs-dir", str(runs), check=False)
     assert_user_error(result, "--track needs wandb", "pip install wandb")
     assert not runs.exists()
+
+
+def test_a_failed_wandb_start_leaves_no_run_folder(local, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "no-such-mode")  # W&B refuses its settings at wandb.init
+    runs = tmp_path / "runs"
+    result = run_script(
+        SCRIPT, *("--model", local["model"], "--dataset", local["dataset"]),
+        *("--track", "--runs-dir", str(runs)), check=False,
+    )  # fmt: skip
+    assert_user_error(result, "error: --track: W&B did not start:")
+    assert not os.listdir(runs)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_keeps_the_logs_and_says_where(local, tmp_path, sig):
+    runs = tmp_path / "runs"
+    # 100 target returns: seconds of closed loop left when the first one is done
+    targets = [str(target) for target in range(100, 10_100, 100)]
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--model", local["model"], "--dataset", local["dataset"],
+         "--closed-loop", "--episodes", "2", "--target-return", *targets,
+         "--runs-dir", str(runs)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
+    )  # fmt: skip
+    for line in process.stdout:
+        if line.startswith("closed loop, target 100:"):  # the open loop is logged
+            break
+    process.send_signal(sig)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 128 + sig, stderr
+    (run_dir,) = runs.iterdir()
+    assert re.fullmatch(
+        rf"interrupted at the closed loop, target return \d+: {re.escape(str(run_dir))} keeps "
+        "the logs written so far",
+        stderr.strip(),
+    ), stderr
+    assert "summary" not in stdout and not (run_dir / "dataset_returns.png").exists()
+    # What was logged before the signal is on disk: the writer was flushed.
+    scalars = read_scalars(run_dir)
+    assert scalars["dataset/trajectories"] == [(0, len(LENGTHS))]
+    assert "open_loop/best_mae" in scalars and "open_loop/seconds" in scalars
