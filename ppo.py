@@ -18,10 +18,12 @@ Discrete observations are one-hot encoded, Box observations used as float vector
 must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
 """
 
-import io
 import math
 import os
 import random
+import re
+import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -32,8 +34,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from PIL import Image
-from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
@@ -61,10 +61,10 @@ class Args:
     """how many greedy episodes to record with --capture-video"""
     env_id: str = "WindyGrid-v0"
     """the id of the environment (Discrete actions; Discrete or Box observations)"""
-    total_episodes: int = 2000
-    """number of training episodes"""
+    total_episodes: int | None = 2000
+    """training episodes (the run ends with whichever budget runs out first)"""
     total_timesteps: int | None = None
-    """also stop after the update that reaches this many environment steps"""
+    """training environment steps (the run ends with whichever budget runs out first)"""
     episodes_per_batch: int = 20
     """whole episodes collected for each update"""
     num_envs: int = 10
@@ -100,7 +100,7 @@ class Args:
     eval_episodes: int = 200
     """number of greedy evaluation episodes after training"""
     eval_interval: int = 0
-    """run a short greedy evaluation every this many updates (0: only after training)"""
+    """run a short greedy evaluation every this many environment steps (0: only after training)"""
     interval_eval_episodes: int = 10
     """episodes in each of those short greedy evaluations"""
     save_model: bool = False
@@ -112,43 +112,43 @@ class Args:
 
 
 def check_args(args: Args) -> None:
-    # nan passes every range check below (each comparison is False), so refuse it first
-    not_finite = [
-        f"--{name.replace('_', '-')} must be a finite number"
-        for name, value in vars(args).items()
+    """One line for every flag value that would fail later, or fail silently."""
+    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
+    problems = [
+        f"{flag} must be a finite number"
+        for flag, value in flags.items()
         if isinstance(value, float) and not math.isfinite(value)
     ]
-    if not_finite:
-        raise SystemExit("error: " + "; ".join(not_finite))
-    problems = [
-        message
-        for bad, message in [
-            (args.seed < 0, "--seed must be >= 0"),
-            (args.total_episodes < 1, "--total-episodes must be at least 1"),
-            (args.total_timesteps is not None and args.total_timesteps < 1,
-             "--total-timesteps must be at least 1"),
-            (args.episodes_per_batch < 1, "--episodes-per-batch must be at least 1"),
-            (args.num_envs < 1, "--num-envs must be at least 1"),
-            (args.learning_rate <= 0, "--learning-rate must be > 0"),
-            (not 0 <= args.gamma <= 1, "--gamma must be in [0, 1]"),
-            (not 0 <= args.gae_lambda <= 1, "--gae-lambda must be in [0, 1]"),
-            (args.update_epochs < 1, "--update-epochs must be at least 1"),
-            (args.num_minibatches < 1, "--num-minibatches must be at least 1"),
-            (args.clip_coef <= 0, "--clip-coef must be > 0"),
-            (args.target_kl is not None and args.target_kl <= 0, "--target-kl must be > 0"),
-            (args.hidden_size < 1, "--hidden-size must be at least 1"),
-            (args.max_grad_norm <= 0, "--max-grad-norm must be > 0"),
-            (args.value_coef < 0, "--value-coef must be >= 0"),
-            (args.entropy_coef < 0, "--entropy-coef must be >= 0"),
-            (args.eval_episodes < 1, "--eval-episodes must be at least 1"),
-            (args.eval_interval < 0, "--eval-interval must be >= 0"),
-            (args.interval_eval_episodes < 1, "--interval-eval-episodes must be at least 1"),
-            (args.video_episodes < 1, "--video-episodes must be at least 1"),
-            (args.load_model is not None and not os.path.isfile(str(args.load_model)),
-             f"--load-model: no such file {args.load_model}"),
+    if not problems:  # nan passes every range check below (each comparison is False)
+        counts_from_zero = ("--seed", "--eval-interval")  # every other int flag counts from 1
+        problems = [
+            f"{flag} must be at least 1"
+            for flag, value in flags.items()
+            if type(value) is int and value < 1 and flag not in counts_from_zero
         ]
-        if bad
-    ]  # fmt: skip
+        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+        checks = {
+            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+                not plain_name or "__" in args.exp_name
+            ),
+            "set --total-episodes or --total-timesteps": not (
+                args.total_episodes or args.total_timesteps
+            ),
+            "--eval-interval must be >= 0": args.eval_interval < 0,
+            "--learning-rate must be > 0": args.learning_rate <= 0,
+            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+            "--gae-lambda must be in [0, 1]": not 0 <= args.gae_lambda <= 1,
+            "--clip-coef must be > 0": args.clip_coef <= 0,
+            "--target-kl must be > 0": args.target_kl is not None and args.target_kl <= 0,
+            "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
+            "--value-coef must be >= 0": args.value_coef < 0,
+            "--entropy-coef must be >= 0": args.entropy_coef < 0,
+            f"--load-model: no such file {args.load_model}": (
+                args.load_model is not None and not os.path.isfile(args.load_model)
+            ),
+        }
+        problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
@@ -193,78 +193,54 @@ class Agent(nn.Module):
         return self.actor(self.trunk(self.encode(obs))).softmax(dim=-1)
 
 
-def load_agent(agent: Agent, path: str, device: torch.device) -> None:
-    """Load a state_dict saved by `--save-model` into `agent`; any other file is one error line."""
-    try:
-        # weights_only: unpickling arbitrary objects could run arbitrary code
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, KeyError, ...
-        raise SystemExit(
-            f"error: cannot load {path}: not a state dict saved with --save-model "
-            f"({type(error).__name__})"
-        ) from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise SystemExit(
-            f"error: cannot load {path}: it holds a {type(state).__name__}, not a state dict "
-            f"saved with --save-model"
-        )
-    expected = agent.state_dict()
-    for name in [*expected, *state]:
-        if name not in state or name not in expected:
-            where = "is missing from the file" if name not in state else "is not in this Agent"
-            raise SystemExit(f"error: cannot load {path}: weight {name} {where}")
-        if state[name].shape != expected[name].shape:
-            raise SystemExit(
-                f"error: cannot load {path}: weight {name} has shape {tuple(state[name].shape)} "
-                f"in the file and {tuple(expected[name].shape)} in this Agent"
-            )
-    agent.load_state_dict(state)
+def budget_spent(episodes: int, steps: int, args: Args) -> float:
+    """The fraction of the run done, in whichever budget (episodes or steps) ends it first."""
+    return max(
+        episodes / (args.total_episodes or math.inf), steps / (args.total_timesteps or math.inf)
+    )
 
 
-def rollout_policy(agent: Agent, obs_space: gym.Space, device: torch.device, greedy=False):
-    """The current policy as a NumPy function for rollouts: (observations, rng) -> actions.
-
-    The policy does not change while a batch is collected, so for Discrete observations every
-    state goes through the network once and each step is a table lookup; Box observations
-    take one batched forward pass per step. Sampling inverts the CDF with one uniform draw.
-    """
-
-    def lookup_table(obs):  # greedy actions, or the cumulative action probabilities
-        with torch.inference_mode():
-            probs = agent.action_probs(torch.as_tensor(obs, device=device)).cpu().numpy()
-        if greedy:
-            return probs.argmax(axis=1)
-        cdf = probs.cumsum(axis=1)
-        cdf[:, -1] = 1.0  # float32 round-off must leave no gap below 1
-        return cdf
-
-    def choose(table, rng):  # inverse-CDF: the first action whose cumulative probability > u
-        return table if greedy else (table > rng.random((len(table), 1))).argmax(axis=1)
-
-    if isinstance(obs_space, gym.spaces.Discrete):
-        table = lookup_table(np.arange(obs_space.n))
-        return lambda obs, rng: choose(table[obs], rng)
-    return lambda obs, rng: choose(lookup_table(obs), rng)
+def logs_episode(episode: int) -> bool:
+    """Whether to log the `episode`-th episode: each up to 10,000, then every 10th up to 100,000,
+    every 100th up to a million, ...: 9,000 points a decade, so a long run's log stays small."""
+    return episode % 10 ** max(0, len(str(episode)) - 4) == 0
 
 
 def sampling_rng(seed: int) -> np.random.Generator:
-    """The policy's own random stream: a child of `seed`, independent of the envs' streams.
-
-    Seeded with the same number, NumPy generators draw the same numbers as the env's
-    `np_random`: every action would be correlated with the wind it meets.
-    """
+    """The policy's own random stream: a child of `seed`. Seeded with `seed` itself, it would
+    draw the env's `np_random` numbers: every action would be correlated with the wind it meets."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
 
 
-def collect_episodes(vector_env, policy, num_episodes: int, rng):
-    """Run exactly `num_episodes` whole episodes from a reset with `policy(obs, rng)`.
+def action_table(agent: Agent, obs, device: torch.device, greedy: bool) -> np.ndarray:
+    """The policy at each of `obs`: the greedy action, or the cumulative action probabilities
+    that `sample_actions` draws from."""
+    with torch.inference_mode():
+        probs = agent.action_probs(torch.as_tensor(obs, device=device)).cpu().numpy()
+    if greedy:
+        return probs.argmax(axis=1)
+    cdf = probs.cumsum(axis=1)
+    cdf[:, -1] = 1.0  # float32 round-off must leave no gap below 1
+    return cdf
 
-    Returns per-step arrays of shape (steps, num_envs): obs, actions, rewards, next_obs,
-    terminations (a terminal state reached), dones (last step of an episode, terminated or
-    truncated) and valid (a real sample), plus each episode's return, length, success and
-    end step (the number of samples in the batch when it ended).
+
+def sample_actions(cdf: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Inverse CDF, one uniform draw u a row: the first action whose cumulative probability > u."""
+    return (cdf > rng.random((len(cdf), 1))).argmax(axis=1)
+
+
+def collect_episodes(vector_env, agent, device, num_episodes: int, rng, greedy=False) -> dict:
+    """Run exactly `num_episodes` whole episodes from a reset, with the agent's policy sampled
+    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
+    rewards, next_obs, terminations (a terminal state reached), dones (last step of an episode,
+    terminated or truncated) and valid (a real sample), plus each episode's return, length,
+    success and end step (the number of samples in the batch when it ended).
     """
-    num_envs = vector_env.num_envs
+    obs_space, num_envs = vector_env.single_observation_space, vector_env.num_envs
+    # The policy does not change while a batch is collected: for Discrete observations every
+    # state goes through the network once, then a step is a lookup; Box ones take a forward pass.
+    discrete = isinstance(obs_space, gym.spaces.Discrete)
+    table = action_table(agent, np.arange(obs_space.n), device, greedy) if discrete else None
     # Each env runs a share of the episodes fixed before any starts: keeping whichever
     # episodes finish first instead would over-sample the short ones.
     remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
@@ -275,7 +251,8 @@ def collect_episodes(vector_env, policy, num_episodes: int, rng):
     obs, _ = vector_env.reset()
     steps, successes = [], []
     while episodes_left:
-        actions = policy(obs, rng)
+        policy = action_table(agent, obs, device, greedy) if table is None else table[obs]
+        actions = policy if greedy else sample_actions(policy, rng)
         next_obs, rewards, terminations, truncations, infos = vector_env.step(actions)
         valid = active & fresh
         ended = terminations | truncations
@@ -300,10 +277,9 @@ def collect_episodes(vector_env, policy, num_episodes: int, rng):
     starts = np.concatenate(([0], ends[:-1] + 1))
     batch["episode_returns"] = np.add.reduceat(batch["rewards"].T[by_env], starts)
     batch["episode_lengths"] = ends - starts + 1
+    samples_so_far = batch["valid"].sum(axis=1).cumsum()
     # nonzero walks dones.T env by env, in time order: the episodes' order above
-    batch["episode_end_steps"] = (
-        batch["valid"].sum(axis=1).cumsum()[np.nonzero(batch["dones"].T)[1]]
-    )
+    batch["episode_end_steps"] = samples_so_far[np.nonzero(batch["dones"].T)[1]]
     has_success = len(successes) == len(steps)
     batch["episode_successes"] = np.array(successes).T[by_env][ends] if has_success else None
     return batch
@@ -345,8 +321,9 @@ def approx_kl(log_ratio: torch.Tensor) -> torch.Tensor:
     return ((log_ratio.exp() - 1) - log_ratio).mean()
 
 
-def compute_loss(agent: Agent, obs, actions, old_log_probs, old_values, advantages, returns,
-                 args: Args):  # fmt: skip
+def compute_loss(
+    agent: Agent, obs, actions, old_log_probs, old_values, advantages, returns, args: Args
+):
     """The loss on a minibatch of samples, and the scalars to log for it."""
     logits, values = agent(obs)
     log_pi = logits.log_softmax(dim=-1)  # log pi(. | s); torch's Categorical costs a third more
@@ -361,98 +338,41 @@ def compute_loss(agent: Agent, obs, actions, old_log_probs, old_values, advantag
         clipped_values = old_values + (values - old_values).clamp(-args.clip_coef, args.clip_coef)
         value_loss = torch.max((values - returns) ** 2, (clipped_values - returns) ** 2).mean()
     loss = policy_loss + args.value_coef * value_loss - args.entropy_coef * entropy
-    return loss, {
+    losses = {
         "losses/policy_loss": policy_loss.item(),
         "losses/entropy": entropy.item(),
         "losses/value_loss": value_loss.item(),
         "losses/approx_kl": approx_kl(log_ratio.detach()).item(),
         "losses/clipfrac": clipfrac.item(),
     }
+    return loss, losses
 
 
-def exact_expected_return(env: gym.Env, horizon: int, policy: np.ndarray | None = None) -> float:
-    """Expected undiscounted return from the start distribution within `horizon` steps.
-
-    `policy[s, a]` holds action probabilities; None gives the optimum. Computed by backward
-    induction on the env's transition model `P`, so it carries no sampling noise.
-    """
-    model = env.unwrapped.P
-    num_states, num_actions = len(model), len(model[0])
-    expected_reward = np.zeros((num_states, num_actions))
-    continuation = np.zeros((num_states, num_actions, num_states))  # P(s' | s, a), s' not terminal
-    for s, actions in model.items():
-        for a, outcomes in actions.items():
-            for prob, next_state, reward, terminated in outcomes:
-                expected_reward[s, a] += prob * reward
-                if not terminated:
-                    continuation[s, a, next_state] += prob
-    values = np.zeros(num_states)
-    for _ in range(horizon):
-        q_values = expected_reward + continuation @ values
-        values = q_values.max(axis=1) if policy is None else (q_values * policy).sum(axis=1)
-    return float(env.unwrapped.initial_state_distrib @ values)
-
-
-def check_can_record(env: gym.Env) -> None:
-    """Before any training: stop with one line where no video could be recorded."""
-    try:
-        import moviepy  # noqa: F401  (Gymnasium's RecordVideo writes its MP4 files with it)
-
-        env.reset()
-        env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
-    except (ImportError, gym.error.DependencyNotInstalled) as error:
-        raise SystemExit(f"error: --capture-video: {error}") from None
-
-
-def record_videos(env: gym.Env, act, video_dir: str, episodes: int, seed: int) -> list:
-    """Record `episodes` episodes of `act(obs) -> action`; return (MP4 path, frames) of each.
-
-    Gymnasium's RecordVideo writes the MP4 files; the frames, rendered once more, go to
-    TensorBoard. `env` (made with render_mode="rgb_array") serves nothing else, so recording
-    changes no logged number.
-    """
-    env = gym.wrappers.RecordVideo(
-        env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
-    )
-    videos = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
-        frames, done = [env.render()], False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(act(obs))
-            frames.append(env.render())
-            done = terminated or truncated
-        videos.append((os.path.join(video_dir, f"greedy-episode-{episode}.mp4"), np.stack(frames)))
-    env.close()
-    return videos
-
-
-def add_video(writer: SummaryWriter, tag: str, frames: np.ndarray, step: int, fps: float) -> None:
-    """Add frames to TensorBoard as an animated GIF, the form in which it shows videos.
-
-    torch's own add_video needs moviepy 1 (moviepy.editor); Gymnasium's RecordVideo, moviepy 2.
-    """
-    # a fast palette per frame: PIL's default adaptive one takes twice as long
-    images = [Image.fromarray(frame).quantize(method=Image.Quantize.FASTOCTREE) for frame in frames]
-    gif = io.BytesIO()
-    images[0].save(
-        gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
-    )
-    image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
-                          encoded_image_string=gif.getvalue())  # fmt: skip
-    writer._get_file_writer().add_summary(
-        Summary(value=[Summary.Value(tag=tag, image=image)]), step
-    )
-
-
-def policy_table(agent: Agent, num_states: int, device: torch.device, greedy=False) -> np.ndarray:
-    """pi(a | s) for every state of a Discrete observation space; greedy: one-hot rows."""
-    with torch.inference_mode():
-        probs = agent.action_probs(torch.arange(num_states, device=device)).double().cpu().numpy()
-    return np.eye(probs.shape[1])[probs.argmax(axis=1)] if greedy else probs
+def evaluate(vector_env, agent, device, episodes: int) -> dict:
+    """The greedy policy's mean and std return, mean length and success rate (None where the env
+    reports none) over `episodes` episodes, and `returns`, the first 10,000 returns, to log;
+    1,000 episodes at a time with running sums, as envs.evaluate: memory stays flat."""
+    sums, reports_success = np.zeros(4), True  # of returns, squared returns, lengths, successes
+    logged = []
+    for first in range(0, episodes, 1000):
+        chunk = collect_episodes(vector_env, agent, device, min(1000, episodes - first), None, True)
+        returns, successes = chunk["episode_returns"], chunk["episode_successes"]
+        reports_success = reports_success and successes is not None
+        successes = successes.sum() if reports_success else 0
+        sums += [returns.sum(), (returns**2).sum(), chunk["episode_lengths"].sum(), successes]
+        logged += returns[: max(0, 10_000 - first)].tolist()
+    mean, mean_square, mean_length, success_rate = (sums / episodes).tolist()
+    return {
+        "mean_return": mean,
+        "std_return": math.sqrt(max(mean_square - mean**2, 0.0)),
+        "mean_length": mean_length,
+        "success_rate": success_rate if reports_success else None,
+        "returns": np.array(logged),
+    }
 
 
 if __name__ == "__main__":
+    # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
     check_args(args)
     if args.track:
@@ -461,39 +381,49 @@ if __name__ == "__main__":
         except ImportError:
             raise SystemExit("error: --track needs wandb: pip install wandb") from None
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    rng = sampling_rng(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     vector_env = make_envs(args.env_id, args.num_envs)
     eval_env = make_envs(args.env_id, args.num_envs)
-    obs_space = vector_env.single_observation_space
-    agent = Agent(obs_space, vector_env.single_action_space.n, args.hidden_size).to(device)
-    if args.load_model is not None:
-        load_agent(agent, args.load_model, device)
-    # The vector env hides its sub-envs' transition model; one single env of the id exposes it.
-    model_env = envs.make(args.env_id)
     if args.capture_video:
         video_env = envs.make(args.env_id, render_mode="rgb_array")
-        check_can_record(video_env)
-    has_model = hasattr(model_env.unwrapped, "P") and isinstance(obs_space, gym.spaces.Discrete)
-    if has_model:
-        # CliffWalking has no time limit: 1000 steps stand in for its endless horizon
-        horizon = model_env.spec.max_episode_steps or 1000
-        optimum = exact_expected_return(model_env, horizon)
+        envs.check_can_record(video_env)
+    obs_space, num_actions = vector_env.single_observation_space, vector_env.single_action_space.n
 
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)  # before the network: its initial weights are drawn from it
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     vector_env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 10_000)  # evaluation never replays a training seed
+    rng = sampling_rng(args.seed)
+    agent = Agent(obs_space, num_actions, args.hidden_size).to(device)
+    if args.load_model is not None:
+        try:  # weights_only: unpickling arbitrary objects could run arbitrary code
+            state = torch.load(args.load_model, map_location=device, weights_only=True)
+            agent.load_state_dict(state)  # strict: every weight of this network, of its shape
+        except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
+            detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
+            reason = (
+                detail[1].strip()
+                if isinstance(error, RuntimeError) and len(detail) > 1
+                else f"not a state dict saved with --save-model ({type(error).__name__})"
+            )
+            raise SystemExit(f"error: cannot load {args.load_model}: {reason}") from None
+        if not all(weight.isfinite().all() for weight in state.values()):
+            raise SystemExit(
+                f"error: cannot load {args.load_model}: it holds NaN or infinite weights"
+            )
+    # The vector env hides its sub-envs' transition model; one single env of the id exposes it.
+    ruler = envs.exact_ruler(envs.make(args.env_id))  # None where the env exposes no model
 
-    unix_time = int(time.time())
+    def act(obs):  # the greedy policy at one observation, for the videos
+        return int(action_table(agent, np.array([obs]), device, greedy=True)[0])
+
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
-    suffix = "-eval" if args.load_model is not None else ""
-    while True:  # never reuse another run's folder
-        run_dir = os.path.join(
-            args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
-        )
+    suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
+    while True:  # never reuse another run's folder: if this second's is taken, the next one
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
+        run_dir = os.path.join(args.runs_dir, run_name)
         try:
             os.makedirs(run_dir)
             break
@@ -502,12 +432,14 @@ if __name__ == "__main__":
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     if args.track:
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
-            sync_tensorboard=True,  # before the SummaryWriter: every scalar goes to W&B too
             config=vars(args),
-            name=os.path.basename(run_dir),
+            name=run_name,
             dir=run_dir,
             save_code=True,
         )
@@ -516,168 +448,176 @@ if __name__ == "__main__":
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
+    # TensorBoard's add_scalar takes about 50 us, as long as a few steps here, so scalars
+    # wait in a list, written at each progress report and at least every 5 s of training.
+    scalars = deque()  # (tag, value, step)
 
-    # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
-    num_updates = 0 if args.load_model else -(-args.total_episodes // args.episodes_per_batch)
-    global_step, train_seconds, regret, reported_progress = 0, 0.0, 0.0, 0.0
-    # TensorBoard's pure-Python writer costs about 25 us a scalar, so scalars are buffered
-    # and written outside the timed loop: at each progress report, and at least every
-    # few seconds, so that a killed run keeps all but its last seconds.
-    pending_logs, recent_returns = [], deque(maxlen=100)
-    started = time.perf_counter()
-    for update in range(1, num_updates + 1):
-        num_episodes = min(
-            args.episodes_per_batch, args.total_episodes - (update - 1) * args.episodes_per_batch
-        )
-        batch = collect_episodes(
-            vector_env, rollout_policy(agent, obs_space, device), num_episodes, rng
-        )
-        if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
-            spent = max(
-                (update - 1) / num_updates, global_step / (args.total_timesteps or math.inf)
+    def write_scalars():
+        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
+            writer.add_scalar(*scalars.popleft())
+        writer.flush()
+
+    episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        # Training: the loop over updates, each on a batch of whole episodes.
+        # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
+        optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
+        recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
+        progress, reported_progress, evaluations = 0.0, 0.0, 0
+        started = last_print = time.perf_counter()
+        while args.load_model is None and progress < 1:
+            # the last batch holds only the episodes left (min with inf: an int all the same)
+            num_episodes = min(args.episodes_per_batch, (args.total_episodes or math.inf) - episode)
+            batch = collect_episodes(vector_env, agent, device, num_episodes, rng)
+            if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
+                optimizer.param_groups[0]["lr"] = (1 - progress) * args.learning_rate
+            valid = batch["valid"]
+            with torch.no_grad():  # pi_old and V_old: the network as it collected the batch
+                logits, values = agent(torch.as_tensor(batch["obs"]).flatten(0, 1).to(device))
+                _, next_values = agent(torch.as_tensor(batch["next_obs"]).flatten(0, 1).to(device))
+            advantages = generalized_advantages(
+                batch["rewards"], values.view(valid.shape).cpu().numpy(),
+                next_values.view(valid.shape).cpu().numpy(), batch["terminations"], batch["dones"],
+                args.gamma, args.gae_lambda,
+            )[valid]  # fmt: skip
+            obs = torch.as_tensor(batch["obs"][valid], device=device)
+            actions = torch.as_tensor(batch["actions"][valid], device=device)
+            is_sample = torch.as_tensor(valid.ravel(), device=device)
+            old_log_pi = logits[is_sample].log_softmax(-1)  # log pi_old(. | s)
+            old_log_probs = old_log_pi.gather(1, actions.long()[:, None])[:, 0]
+            old_values = values[is_sample]
+            advantages = torch.as_tensor(advantages, dtype=torch.float32, device=device)
+            returns = advantages + old_values  # the critic's target: the lambda-return
+
+            batch_size = len(returns)
+            minibatch_size = math.ceil(batch_size / args.num_minibatches)
+            if args.norm_adv and (batch_size - 1) % minibatch_size == 0:  # the last one: 1 sample
+                raise SystemExit(
+                    f"error: --num-minibatches {args.num_minibatches} leaves a minibatch of 1 "
+                    f"sample (batch size {batch_size}, minibatch size {minibatch_size}): its "
+                    "normalised advantage is 0, so it would train no policy; use fewer or "
+                    "--no-norm-adv"
+                )
+            for _ in range(args.update_epochs):
+                order = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = order[start : start + minibatch_size]
+                    loss, losses = compute_loss(
+                        agent, obs[mb], actions[mb], old_log_probs[mb], old_values[mb],
+                        advantages[mb], returns[mb], args,
+                    )  # fmt: skip
+
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and losses["losses/approx_kl"] > args.target_kl:
+                    break  # the policy moved too far from the one that collected the batch
+
+            return_var = returns.var(correction=0).item()  # how much of it the old critic explained
+            unexplained = (returns - old_values).var(correction=0).item()
+            losses["losses/explained_variance"] = (
+                1 - unexplained / return_var if return_var else math.nan
             )
-            optimizer.param_groups[0]["lr"] = (1 - spent) * args.learning_rate
-        valid = batch["valid"]
-        with torch.no_grad():  # pi_old and V_old: the network as it collected the batch
-            logits, values = agent(torch.as_tensor(batch["obs"], device=device).flatten(0, 1))
-            _, next_values = agent(torch.as_tensor(batch["next_obs"], device=device).flatten(0, 1))
-        advantages = generalized_advantages(
-            batch["rewards"], values.view(valid.shape).cpu().numpy(),
-            next_values.view(valid.shape).cpu().numpy(), batch["terminations"], batch["dones"],
-            args.gamma, args.gae_lambda,
-        )[valid]  # fmt: skip
-        obs = torch.as_tensor(batch["obs"][valid], device=device)
-        actions = torch.as_tensor(batch["actions"][valid], device=device)
-        is_sample = torch.as_tensor(valid.ravel(), device=device)
-        old_log_probs = logits[is_sample].log_softmax(-1).gather(1, actions.long()[:, None])[:, 0]
-        old_values = values[is_sample]
-        advantages = torch.as_tensor(advantages, dtype=torch.float32, device=device)
-        returns = advantages + old_values  # the critic's target: the lambda-return
+            losses["charts/learning_rate"] = optimizer.param_groups[0]["lr"]
 
-        batch_size = len(returns)
-        minibatch_size = -(-batch_size // args.num_minibatches)
-        for _ in range(args.update_epochs):
-            order = torch.randperm(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                mb = order[start : start + minibatch_size]
-                loss, losses = compute_loss(
-                    agent, obs[mb], actions[mb], old_log_probs[mb], old_values[mb],
-                    advantages[mb], returns[mb], args,
-                )  # fmt: skip
+            end_steps = global_step + batch["episode_end_steps"]
+            for i in np.argsort(end_steps, kind="stable"):  # each episode at the step it ended
+                episode, step = episode + 1, end_steps[i]
+                episode_return = batch["episode_returns"][i]
+                recent_returns.append(episode_return)
+                if ruler:  # what the episodes so far fell short of the optimum
+                    regret += ruler.optimum - episode_return
+                if logs_episode(episode):
+                    scalars.append(("charts/episodic_return", episode_return, step))
+                    scalars.append(("charts/episodic_length", batch["episode_lengths"][i], step))
+                    if ruler:
+                        scalars.append(("charts/regret", regret, step))
+            global_step += int(valid.sum())
+            scalars += [(tag, value, global_step) for tag, value in losses.items()]
 
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-            if args.target_kl is not None and losses["losses/approx_kl"] > args.target_kl:
-                break  # the policy moved too far from the one that collected the batch
+            progress = budget_spent(episode, global_step, args)
+            report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
+            evaluate_now = args.eval_interval and global_step // args.eval_interval > evaluations
+            if report or evaluate_now or time.perf_counter() - started >= 5.0:
+                train_seconds += time.perf_counter() - started
+                sps = int(global_step / train_seconds)
+                scalars.append(("charts/SPS", sps, global_step))
+                if ruler and (report or evaluate_now):  # a learning curve free of evaluation noise
+                    greedy = action_table(agent, np.arange(obs_space.n), device, greedy=True)
+                    scalars.append(
+                        ("charts/expected_return", ruler.expected_return(greedy), global_step)
+                    )
+                if evaluate_now:
+                    evaluations = global_step // args.eval_interval
+                    greedy = evaluate(eval_env, agent, device, args.interval_eval_episodes)
+                    scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    scalars.append(("charts/train_seconds", train_seconds, global_step))
+                if report or time.perf_counter() - last_print >= 30.0:
+                    reported_progress, last_print = progress, time.perf_counter()
+                    print(
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"entropy={losses['losses/entropy']:.3f} SPS={sps}"
+                    )
+                write_scalars()
+                started = time.perf_counter()
 
-        return_var = returns.var(correction=0).item()  # how much of it the old critic explained
-        unexplained = (returns - old_values).var(correction=0).item()
-        losses["losses/explained_variance"] = (
-            1 - unexplained / return_var if return_var else math.nan
-        )
-        losses["charts/learning_rate"] = optimizer.param_groups[0]["lr"]
-        end_steps = global_step + batch["episode_end_steps"]
-        global_step += int(valid.sum())
-        pending_logs.append(
-            (global_step, end_steps, batch["episode_returns"], batch["episode_lengths"], losses)
-        )
-        recent_returns.extend(batch["episode_returns"])
-        # The run ends with whichever budget runs out first; progress is reported in tenths.
-        progress = max(update / num_updates, global_step / (args.total_timesteps or math.inf))
-        report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
-        is_eval_update = args.eval_interval and update % args.eval_interval == 0
-        if report or is_eval_update or time.perf_counter() - started >= 5.0:
-            train_seconds += time.perf_counter() - started
-            for step, end_steps, episode_returns, episode_lengths, scalars in pending_logs:
-                # each episode at the step at which it ended, in the order they ended
-                for i in np.argsort(end_steps, kind="stable"):
-                    writer.add_scalar("charts/episodic_return", episode_returns[i], end_steps[i])
-                    writer.add_scalar("charts/episodic_length", episode_lengths[i], end_steps[i])
-                    if has_model:  # what the episodes so far fell short of the optimum
-                        regret += optimum - episode_returns[i]
-                        writer.add_scalar("charts/regret", regret, end_steps[i])
-                for tag, value in scalars.items():
-                    writer.add_scalar(tag, value, step)
-            writer.add_scalar("charts/SPS", int(global_step / train_seconds), global_step)
-            if has_model and (report or is_eval_update):  # a learning curve free of noise
-                greedy_table = policy_table(agent, obs_space.n, device, greedy=True)
-                expected_return = exact_expected_return(model_env, horizon, greedy_table)
-                writer.add_scalar("charts/expected_return", expected_return, global_step)
-            if is_eval_update:
-                greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
-                greedy = collect_episodes(eval_env, greedy_policy, args.interval_eval_episodes, rng)
-                writer.add_scalar(
-                    "charts/greedy_return", greedy["episode_returns"].mean(), global_step
-                )
-                writer.add_scalar("charts/train_seconds", train_seconds, global_step)
-            if report:
-                reported_progress = progress
-                print(
-                    f"[{100 * min(progress, 1):3.0f}%] update={update} global_step={global_step} "
-                    f"mean_return={np.mean(recent_returns):.2f} "
-                    f"entropy={losses['losses/entropy']:.3f} SPS={int(global_step / train_seconds)}"
-                )
-            pending_logs.clear()
-            writer.flush()  # the writer's thread would otherwise compete with the timed loop
-            started = time.perf_counter()
-        if progress >= 1:
-            break
-    greedy_policy = rollout_policy(agent, obs_space, device, greedy=True)
-    evaluation = collect_episodes(eval_env, greedy_policy, args.eval_episodes, rng)
-    returns, successes = evaluation["episode_returns"], evaluation["episode_successes"]
-    for episode, episode_return in enumerate(returns):
-        writer.add_scalar("eval/episodic_return", episode_return, episode)
-    summary = {"eval_mean_return": float(np.mean(returns))}
-    if successes is not None:
-        summary["eval_success_rate"] = float(np.mean(successes))
-        writer.add_scalar("eval/success_rate", summary["eval_success_rate"], global_step)
-    if has_model:
-        sampling_table = policy_table(agent, obs_space.n, device)
-        greedy_table = policy_table(agent, obs_space.n, device, greedy=True)
-        summary["eval_expected_return"] = exact_expected_return(model_env, horizon, greedy_table)
-        stochastic = exact_expected_return(model_env, horizon, sampling_table)
-        writer.add_scalar("eval/expected_return", summary["eval_expected_return"], global_step)
-        writer.add_scalar("eval/expected_return_stochastic", stochastic, global_step)
-        writer.add_scalar("eval/optimal_return", optimum, global_step)
+        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
+        evaluation = evaluate(eval_env, agent, device, args.eval_episodes)
+        for episode, episode_return in enumerate(evaluation["returns"]):
+            scalars.append(("eval/episodic_return", episode_return, episode))
+        summary = {"eval_mean_return": evaluation["mean_return"]}
+        if evaluation["success_rate"] is not None:
+            summary["eval_success_rate"] = evaluation["success_rate"]
+            scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        if ruler:
+            with torch.inference_mode():  # pi(a | s) in every state
+                probs = agent.action_probs(torch.arange(obs_space.n, device=device)).cpu().numpy()
+            summary["eval_expected_return"] = ruler.expected_return(probs.argmax(axis=1))
+            stochastic = ruler.expected_return(probs)
+            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
+            scalars.append(("eval/expected_return_stochastic", stochastic, global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{summary['eval_expected_return']:.3f}, sampling policy {stochastic:.3f}, "
+                f"optimum {ruler.optimum:.3f}"
+            )
         print(
-            f"exact expected return over {horizon} steps: greedy policy "
-            f"{summary['eval_expected_return']:.3f}, sampling policy {stochastic:.3f}, "
-            f"optimum {optimum:.3f}"
+            f"greedy evaluation, {args.eval_episodes} episodes: mean return "
+            f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
+            f"mean length {evaluation['mean_length']:.1f}"
         )
-    print(
-        f"greedy evaluation, {len(returns)} episodes: mean return {np.mean(returns):.3f} "
-        f"(std {np.std(returns):.3f}), mean length {np.mean(evaluation['episode_lengths']):.1f}"
-    )
-    if args.capture_video:
-        video_policy = rollout_policy(agent, obs_space, device, greedy=True)
-        videos = record_videos(
-            video_env, lambda obs: int(video_policy(np.array([obs]), None)[0]),
-            os.path.join(run_dir, "videos"), args.video_episodes, args.seed + 10_000,
-        )  # fmt: skip
-        fps = video_env.metadata.get("render_fps", 30)
-        for episode, (_, frames) in enumerate(videos):
-            add_video(writer, "eval/video", frames, episode, fps)
-        if args.track:
-            wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path, _ in videos]})
-        print(f"{len(videos)} videos in {os.path.join(run_dir, 'videos')}")
-    if args.save_model:
-        torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
-        print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+        write_scalars()
 
+        if args.capture_video:
+            video_dir = os.path.join(run_dir, "videos")
+            paths = envs.record_episodes(
+                video_env, act, video_dir, args.video_episodes, args.seed + 10_000, writer
+            )
+            if args.track:
+                wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
+            print(f"{len(paths)} videos in {video_dir}")
+        if args.save_model:
+            torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
+            print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+
+    except KeyboardInterrupt:
+        write_scalars()
+        print(
+            f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
     vector_env.close()
     eval_env.close()
-    model_env.close()
     writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
-    print(
-        "summary "
-        + " ".join(
-            f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
-        )
-        + f" run_dir={run_dir}"
-    )
+    pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+    print("summary", *pairs, f"run_dir={run_dir}")

@@ -1,9 +1,9 @@
 """CartPole-v1 with a 100k-step budget: REINFORCE and A2C over seeds 0-4.
 
 Runs `benchmark.py` with the per-env flags the README documents, plus a 10-episode greedy
-evaluation every 5 updates, then reads the run logs for the environment steps and training
-seconds at which that greedy return first reached 475, beside the final 100-episode
-greedy evaluation.
+evaluation at the first update at or past every 2,000 environment steps (`--eval-interval`
+counts steps), then reads the run logs for the environment steps and training seconds at which
+that greedy return first reached 475, beside the final 100-episode greedy evaluation.
 
     python benchmarks/bench_cartpole.py [--runs-dir runs/cartpole]
 """
@@ -20,7 +20,7 @@ from scripttools import read_scalars  # noqa: E402
 
 FLAGS = (
     "--episodes-per-batch 4 --num-envs 4 --learning-rate 1e-2 --total-episodes 100000 "
-    "--total-timesteps 100000 --eval-episodes 100 --eval-interval 5"
+    "--total-timesteps 100000 --eval-episodes 100 --eval-interval 2000"
 )
 THRESHOLD = 475.0
 

@@ -8,7 +8,7 @@ machine at the same moment. Protocol: a 10-episode greedy evaluation (eval env s
 seed) at the first update ending at or past every 10,000 steps; reported are the first such
 check that averages >= 475 (its env steps and the training seconds so far, evaluations not
 counted), the training seconds of the whole budget and a final 100-episode greedy mean.
-ppo.py evaluates after every update (`--eval-interval 1`) and the checks are read from its log.
+ppo.py makes the same checks itself (`--eval-interval 10000`: environment steps) and logs them.
 
     python benchmarks/bench_ppo_sb3.py [--seeds 0 1 2 3 4] [--runs-dir runs/ppo_sb3]
 
@@ -32,7 +32,8 @@ BUDGET, CHECK_EVERY, THRESHOLD = 100_000, 10_000, 475.0
 PPO_FLAGS = (
     "--env-id CartPole-v1 --num-envs 4 --episodes-per-batch 4 --learning-rate 3e-3 "
     "--entropy-coef 0 --update-epochs 10 --num-minibatches 4 "
-    f"--total-episodes 100000 --total-timesteps {BUDGET} --eval-episodes 100 --eval-interval 1"
+    f"--total-episodes 100000 --total-timesteps {BUDGET} --eval-episodes 100 "
+    f"--eval-interval {CHECK_EVERY}"
 )
 
 

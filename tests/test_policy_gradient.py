@@ -2,6 +2,7 @@
 
 import importlib
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -11,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import ROOT, assert_user_error, read_scalars, run_in_process
+from scripttools import ROOT, assert_user_error, interrupt_script, read_scalars, run_in_process
 
 import a2c
 import envs
@@ -159,38 +160,80 @@ class FixedPolicy(torch.nn.Module):
         return self.probs.expand(len(obs), -1)
 
 
+CPU = torch.device("cpu")
+
+
 @pytest.mark.parametrize("module", SCRIPTS)
 @pytest.mark.parametrize("obs_space", [gym.spaces.Discrete(100), gym.spaces.Box(-1, 1, (3,))])
-def test_rollout_policy_samples_the_network_probabilities(module, obs_space):
+def test_sampled_actions_follow_the_network_probabilities(module, obs_space):
     probs = [0.1, 0.2, 0.0, 0.3, 0.4]
-    sample = module.rollout_policy(FixedPolicy(probs), obs_space, torch.device("cpu"))
-    greedy = module.rollout_policy(FixedPolicy(probs), obs_space, torch.device("cpu"), greedy=True)
     obs = np.zeros(20_000, dtype=np.int64) if obs_space.shape == () else np.zeros((20_000, 3))
-    actions = sample(obs, np.random.default_rng(0))
+    cdf = module.action_table(FixedPolicy(probs), obs, CPU, greedy=False)
+    actions = module.sample_actions(cdf, np.random.default_rng(0))
     frequencies = np.bincount(actions, minlength=5) / len(actions)
     assert np.abs(frequencies - probs).max() < 4 * np.sqrt(0.25 / len(actions))
     assert frequencies[2] == 0  # a zero-probability action is never drawn
-    assert (greedy(obs[:10], None) == 4).all()
+    assert (cdf[:, -1] == 1).all()  # no float32 gap below 1 for a draw to fall into
+    assert (module.action_table(FixedPolicy(probs), obs[:10], CPU, greedy=True) == 4).all()
 
 
 @pytest.mark.parametrize("module", SCRIPTS)
-def test_rollout_policy_table_follows_the_network(module):
+def test_the_greedy_table_follows_the_network(module):
     torch.manual_seed(0)
     agent = module.Agent(gym.spaces.Discrete(100), 4, 32)
-    greedy = module.rollout_policy(agent, gym.spaces.Discrete(100), torch.device("cpu"), True)
+    greedy = module.action_table(agent, np.arange(100), CPU, greedy=True)
     expected = agent.action_probs(torch.arange(100)).argmax(-1).numpy()
-    np.testing.assert_array_equal(greedy(np.arange(100), None), expected)
+    np.testing.assert_array_equal(greedy, expected)
+
+
+@pytest.mark.parametrize("env_id", ["WindyGrid-v0", "CartPole-v1"])
+def test_collect_samples_with_the_stream_it_is_given_or_acts_greedily(env_id):
+    vector_env = reinforce.make_envs(env_id, 4)
+    policy = FixedPolicy([0.4, 0.6] if env_id == "CartPole-v1" else [0.1, 0.2, 0.3, 0.4])
+    actions = []
+    for seed in [0, 0, 1]:
+        vector_env.reset(seed=5)
+        batch = reinforce.collect_episodes(vector_env, policy, CPU, 8, np.random.default_rng(seed))
+        actions.append(batch["actions"][batch["valid"]])
+    np.testing.assert_array_equal(actions[0], actions[1])  # the same stream, the same actions
+    assert not np.array_equal(actions[0][:20], actions[2][:20])
+    greedy = reinforce.collect_episodes(vector_env, policy, CPU, 8, None, greedy=True)
+    assert (greedy["actions"] == len(policy.probs) - 1).all()
+
+
+def test_evaluation_streams_long_runs_and_keeps_the_first_10000_returns():
+    # CartPole pays +1 a step, so the mean return must equal the mean length; pushing always
+    # right ends each episode in about 10 steps, so 12,000 episodes take a few seconds
+    vector_env = reinforce.make_envs("CartPole-v1", 10)
+    vector_env.reset(seed=0)
+    evaluation = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 12_000)
+    assert evaluation["mean_return"] == pytest.approx(evaluation["mean_length"], rel=1e-12)
+    assert 8 < evaluation["mean_return"] < 11 and evaluation["success_rate"] is None
+    assert 0 < evaluation["std_return"] < 2
+    assert len(evaluation["returns"]) == 10_000  # the ones to log: the first 10,000
+    # the running sums over ten chunks of 1,000 give the mean of the 10,000 returns
+    vector_env.reset(seed=0)
+    again = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 10_000)
+    np.testing.assert_array_equal(again["returns"], evaluation["returns"])
+    assert again["mean_return"] == pytest.approx(np.mean(again["returns"]), rel=1e-12)
+    assert again["std_return"] == pytest.approx(np.std(again["returns"]), rel=1e-6)
+
+
+def test_logs_episode_keeps_every_episode_then_fewer_per_decade():
+    for module in SCRIPTS:
+        logged = [n for n in range(1, 1_000_001) if module.logs_episode(n)]
+        assert logged[:10_000] == list(range(1, 10_001))
+        assert len([n for n in logged if 10_000 <= n < 100_000]) == 9_000
+        assert len([n for n in logged if 100_000 <= n < 1_000_000]) == 9_000
 
 
 @pytest.mark.parametrize("num_envs", [1, 3, 10, 16])
 def test_collect_runs_exactly_the_asked_whole_episodes(num_envs):
     vector_env = envs.make("WindyGrid-v0", num_envs=num_envs)
     vector_env.reset(seed=0)
-    rng = np.random.default_rng(0)
+    rng, uniform = np.random.default_rng(0), FixedPolicy([0.25] * 4)
     for _ in range(3):  # several batches in a row: each starts from fresh resets
-        batch = reinforce.collect_episodes(
-            vector_env, lambda obs, rng: rng.integers(4, size=len(obs)), 10, rng
-        )
+        batch = reinforce.collect_episodes(vector_env, uniform, CPU, 10, rng)
         valid, dones = batch["valid"], batch["dones"]
         assert len(batch["episode_returns"]) == 10 and dones.sum() == 10
         assert batch["episode_lengths"].sum() == valid.sum()
@@ -220,10 +263,7 @@ def test_collect_on_builtin_vector_envs(env_id):
     agent = reinforce.Agent(
         vector_env.single_observation_space, vector_env.single_action_space.n, 8
     )
-    policy = reinforce.rollout_policy(
-        agent, vector_env.single_observation_space, torch.device("cpu")
-    )
-    batch = reinforce.collect_episodes(vector_env, policy, 6, np.random.default_rng(0))
+    batch = reinforce.collect_episodes(vector_env, agent, CPU, 6, np.random.default_rng(0))
     assert len(batch["episode_returns"]) == 6 and batch["episode_successes"] is None
     if env_id == "CartPole-v1":  # +1 a step: returns equal lengths
         np.testing.assert_array_equal(batch["episode_returns"], batch["episode_lengths"])
@@ -265,7 +305,8 @@ def test_script_end_to_end(small_runs):
         assert len(scalars["losses/value_loss"]) == 6
         ratios = [v for _, v in scalars["charts/advantage_std_ratio"]]
         assert len(ratios) == 6 and all(0 < v < 2 for v in ratios)
-        assert f"first 50 updates: std(G - V(s)) / std(G) = {np.mean(ratios):.3f}" in result.stdout
+        line = f"std(G - V(s)) / std(G): {np.mean(ratios):.3f} over the first 6 updates, "
+        assert line + f"{np.mean(ratios):.3f} over the last 6\n" in result.stdout
     else:
         assert "losses/value_loss" not in scalars
 
@@ -322,8 +363,8 @@ def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small
     greedy = np.eye(4)[probs.argmax(axis=1)]
     exact = first.summary["eval_expected_return"]
     independent = independent_expected_return(greedy)
-    own = module.exact_expected_return(gym.make("WindyGrid-v0"), 200, greedy)
-    assert own == pytest.approx(independent, abs=1e-6)
+    ruler = envs.exact_ruler(gym.make("WindyGrid-v0"))  # the scripts' ruler
+    assert ruler.expected_return(probs.argmax(axis=1)) == pytest.approx(independent, abs=1e-6)
     assert exact == pytest.approx(independent, abs=1e-4)  # printed with 4 decimals
     scalars = read_scalars(run_dir)
     assert scalars["eval/expected_return"][0][1] == pytest.approx(exact, abs=1e-4)
@@ -345,14 +386,18 @@ def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small
 def test_runs_on_a_box_observation_env(name, tmp_path):
     result = run_in_process(
         f"{name}.py", "--env-id", "CartPole-v1", "--total-episodes", "20", "--num-envs", "4",
-        "--episodes-per-batch", "4", "--eval-episodes", "4", "--eval-interval", "2",
+        "--episodes-per-batch", "4", "--eval-episodes", "4", "--eval-interval", "150",
         "--runs-dir", str(tmp_path),
     )  # fmt: skip
     assert "eval_success_rate" not in result.summary
     scalars = read_scalars(result.summary["run_dir"])
-    assert len(scalars["losses/policy_loss"]) == 5
-    assert len(scalars["charts/greedy_return"]) == 2  # after updates 2 and 4
-    assert len(scalars["charts/train_seconds"]) == 2
+    update_ends = [step for step, _ in scalars["losses/policy_loss"]]
+    assert len(update_ends) == 5
+    # --eval-interval counts environment steps: at the first update at or past each multiple
+    multiples = range(150, update_ends[-1] + 1, 150)
+    expected = sorted({min(end for end in update_ends if end >= m) for m in multiples})
+    assert [step for step, _ in scalars["charts/greedy_return"]] == expected and expected
+    assert [step for step, _ in scalars["charts/train_seconds"]] == expected
     assert 8 <= result.summary["eval_mean_return"] <= 500
 
 
@@ -372,42 +417,52 @@ def bad_files(folder):
     torch.save(torch.zeros(3), paths["a saved tensor"])
     paths["a pickled module"] = folder / "module.pt"
     torch.save(a2c.Agent(gym.spaces.Discrete(100), 4, 128), paths["a pickled module"])
-    paths["weights of another env"] = folder / "frozenlake.pt"
-    torch.save(
-        a2c.Agent(gym.spaces.Discrete(16), 4, 128).state_dict(), paths["weights of another env"]
-    )
     return paths
 
 
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
 def test_bad_input_is_one_clear_line(name, tmp_path):
     files = bad_files(tmp_path)
-    other = tmp_path / "other_script.pt"
+    module = importlib.import_module(name)
+    other_env, other_script, not_finite = (
+        tmp_path / "frozenlake.pt", tmp_path / "other_script.pt", tmp_path / "nan.pt"
+    )  # fmt: skip
+    torch.save(module.Agent(gym.spaces.Discrete(16), 4, 128).state_dict(), other_env)
     other_module = reinforce if name == "a2c" else a2c
-    torch.save(other_module.Agent(gym.spaces.Discrete(100), 4, 128).state_dict(), other)
+    torch.save(other_module.Agent(gym.spaces.Discrete(100), 4, 128).state_dict(), other_script)
+    weights = module.Agent(gym.spaces.Discrete(100), 4, 128).state_dict()
+    weights["actor.bias"][1] = float("nan")
+    torch.save(weights, not_finite)
     missing_package = "tabular/CliffWalking-v0"  # a jax env
     cases = [
         (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
         (["--env-id", "NoSuchEnv-v0"], ["cannot make environment"]),
         (["--num-envs", "0"], ["--num-envs"]),
         (["--episodes-per-batch", "0", "--gamma", "1.5"], ["--episodes-per-batch", "--gamma"]),
-        (["--seed", "-1"], ["--seed must be >= 0"]),
+        (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--exp-name", "../x"], ["--exp-name must be one plain folder name"]),
+        (["--exp-name", "a/b"], ["--exp-name must be one plain folder name"]),
+        (["--exp-name", "x__1__2"], ["--exp-name must be one plain folder name"]),
+        (["--total-episodes", "None"], ["set --total-episodes or --total-timesteps"]),
+        (["--total-episodes", "0", "--eval-interval", "-1"],
+         ["--total-episodes must be at least 1", "--eval-interval must be >= 0"]),
         (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),
         (["--gamma", "nan", "--max-grad-norm", "inf"], ["--gamma must be a finite", "--max-grad"]),
         (["--load-model", "missing.pt"], ["no such file", "missing.pt"]),
-        (["--load-model", str(files["random bytes"])], ["cannot load", "not a state dict"]),
-        (["--load-model", str(files["a text file"])], ["cannot load", "not a state dict"]),
-        (["--load-model", str(files["a Q table"])], ["cannot load", "not a state dict"]),
-        (["--load-model", str(files["a saved tensor"])], ["it holds a Tensor"]),
-        (["--load-model", str(files["a pickled module"])], ["cannot load", "not a state dict"]),
-        (["--load-model", str(files["weights of another env"])],
-         ["trunk.0.weight has shape (128, 16) in the file and (128, 100) in this Agent"]),
-        (["--load-model", str(other)], ["weight critic."]),
+        (["--load-model", str(other_env)],
+         ["size mismatch for trunk.0.weight", "torch.Size([128, 16])", "torch.Size([128, 100])"]),
+        (["--load-model", str(other_script)],
+         ["Missing key(s)" if name == "a2c" else "Unexpected key(s)", '"critic.weight"']),
+        (["--load-model", str(not_finite)], ["it holds NaN or infinite weights"]),
     ]  # fmt: skip
+    for path in files.values():  # foreign files: one generic reason, naming the file
+        cases.append((["--load-model", str(path)], [f"cannot load {path}: not a state dict"]))
     if importlib.util.find_spec("jax") is None:
         cases.append((["--env-id", missing_package], ["needs the Python package 'jax'"]))
     if name == "a2c":
         cases.append((["--entropy-coef", "nan"], ["--entropy-coef must be a finite number"]))
+        cases.append((["--value-coef", "-1"], ["--value-coef must be >= 0"]))
     runs = tmp_path / "runs"
     for flags, fragments in cases:
         result = run_in_process(f"{name}.py", *flags, "--runs-dir", str(runs), check=False)
@@ -463,3 +518,28 @@ def test_a_killed_run_keeps_its_scalars(tmp_path):
     assert len(run_dirs) == 2
     for run_dir in run_dirs:
         assert len(read_scalars(run_dir).get("charts/episodic_return", [])) > 10, run_dir.name
+
+
+def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
+    # a real process: the signal reaches it once the first progress line is out
+    result = interrupt_script(
+        "reinforce.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT
+    )
+    assert result.stdout.startswith("[ 10%] episode=2000 global_step=")
+    assert result.returncode == 130 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    (run_dir,) = tmp_path.iterdir()
+    assert line.startswith("interrupted at global_step=") and f"{run_dir} keeps the logs" in line
+    scalars = read_scalars(run_dir)
+    assert len(scalars["charts/episodic_return"]) >= 2000 and scalars["losses/policy_loss"]
+    assert "summary" not in result.stdout
+
+
+def test_a_step_budget_alone_ends_the_run(tmp_path):
+    result = run_in_process(
+        "a2c.py", "--total-episodes", "None", "--total-timesteps", "3000", "--eval-episodes", "2",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert 3000 <= result.summary["env_steps"] < 3000 + 10 * 200
+    progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    assert progress[-1].startswith("[100%] episode=") and "entropy=" in progress[-1]

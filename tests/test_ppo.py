@@ -2,13 +2,20 @@
 
 import math
 import os
+import signal
 import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import (
+    assert_user_error,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+    run_script,
+)
 
 import a2c
 import ppo
@@ -129,12 +136,27 @@ def test_actor_and_critic_share_no_weights():
         assert untouched[0].weight.grad is None or not untouched[0].weight.grad.any()
 
 
+class FixedPolicy(torch.nn.Module):
+    """Stands in for an Agent: the same action probabilities in every state."""
+
+    def __init__(self, probs):
+        super().__init__()
+        self.probs = torch.tensor(probs)
+
+    def action_probs(self, obs):
+        return self.probs.expand(len(obs), -1)
+
+
+CPU = torch.device("cpu")
+
+
 def test_collect_keeps_the_real_last_observation_of_a_cut_episode():
     # FrozenLake without slip, always "right": states 0, 1, 2, 3, then 3 until the 100-step
     # limit cuts the episode; the reset that follows shows state 0.
     vector_env = gym.make_vec("FrozenLake-v1", num_envs=2, is_slippery=False)
     vector_env.reset(seed=0)
-    batch = ppo.collect_episodes(vector_env, lambda obs, rng: np.full(len(obs), 2), 2, None)
+    right = FixedPolicy([0.0, 0.0, 1.0, 0.0])
+    batch = ppo.collect_episodes(vector_env, right, CPU, 2, None, greedy=True)
     dones, valid = batch["dones"], batch["valid"]
     assert batch["episode_lengths"].tolist() == [100, 100]
     assert not batch["terminations"].any() and dones[99].all()
@@ -143,9 +165,7 @@ def test_collect_keeps_the_real_last_observation_of_a_cut_episode():
     np.testing.assert_array_equal(batch["next_obs"][:-1][steps], batch["obs"][1:][steps])
     cartpole = ppo.make_envs("CartPole-v1", 3)
     cartpole.reset(seed=0)
-    batch = ppo.collect_episodes(
-        cartpole, lambda obs, rng: np.zeros(len(obs), dtype=np.int64), 3, None
-    )
+    batch = ppo.collect_episodes(cartpole, FixedPolicy([1.0, 0.0]), CPU, 3, None, greedy=True)
     # always pushing left topples the pole: every episode ends in a terminal state
     np.testing.assert_array_equal(batch["terminations"], batch["dones"])
     assert batch["dones"].sum() == 3 and batch["next_obs"].shape == batch["obs"].shape
@@ -213,15 +233,19 @@ def test_saved_model_evaluates_again_without_training(small_runs, tmp_path):
 def test_runs_on_a_box_observation_env_with_a_step_budget(tmp_path):
     result = run_in_process(
         "ppo.py", "--env-id", "CartPole-v1", "--num-envs", "4", "--episodes-per-batch", "4",
-        "--total-timesteps", "600", "--total-episodes", "100000", "--eval-episodes", "4",
-        "--eval-interval", "2", "--target-kl", "0.001", "--clip-vloss", "--runs-dir",
+        "--total-timesteps", "600", "--total-episodes", "None", "--eval-episodes", "4",
+        "--eval-interval", "100", "--target-kl", "0.001", "--clip-vloss", "--runs-dir",
         str(tmp_path),
     )  # fmt: skip
     assert "eval_success_rate" not in result.summary
     assert 600 <= result.summary["env_steps"] < 600 + 4 * 500
     scalars = read_scalars(result.summary["run_dir"])
-    updates = len(scalars["losses/policy_loss"])
-    assert updates >= 2 and len(scalars["charts/greedy_return"]) == updates // 2
+    update_ends = [step for step, _ in scalars["losses/policy_loss"]]
+    assert len(update_ends) >= 2
+    # --eval-interval counts environment steps: at the first update at or past each multiple
+    multiples = range(100, update_ends[-1] + 1, 100)
+    expected = sorted({min(end for end in update_ends if end >= m) for m in multiples})
+    assert [step for step, _ in scalars["charts/greedy_return"]] == expected
     # annealed by the step budget, the one that ends this run
     logged = scalars["charts/learning_rate"]
     for (_, lr), (steps_before, _) in zip(logged[1:], logged, strict=False):
@@ -241,9 +265,12 @@ def test_bad_input_is_one_clear_line(tmp_path):
         (["--target-kl", "-0.1"], ["--target-kl must be > 0"]),
         (["--target-kl", "nan"], ["--target-kl must be a finite number"]),
         (["--clip-coef", "inf"], ["--clip-coef must be a finite number"]),
-        (["--seed", "-1"], ["--seed must be >= 0"]),
+        (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--exp-name", "../x"], ["--exp-name must be one plain folder name"]),
+        (["--total-episodes", "None"], ["set --total-episodes or --total-timesteps"]),
         (["--load-model", "missing.pt"], ["no such file", "missing.pt"]),
-        (["--load-model", str(other)], ["weight critic.0.weight is missing from the file"]),
+        (["--load-model", str(other)], ['Missing key(s) in state_dict: "critic.0.weight"']),
     ]  # fmt: skip
     runs = tmp_path / "runs"
     for flags, fragments in cases:
@@ -261,3 +288,37 @@ def test_frozenlake_where_every_early_return_is_zero(tmp_path):
     assert "eval_expected_return" in result.summary  # FrozenLake has P too
     explained = [v for _, v in read_scalars(result.summary["run_dir"])["losses/explained_variance"]]
     assert len(explained) == 1 and math.isfinite(explained[0]) and explained[0] <= 1
+
+
+@pytest.mark.parametrize("num_minibatches, minibatch_size", [("1000", 1), ("420", 2)])
+def test_a_minibatch_of_one_sample_is_one_clear_line_not_a_silent_zero_gradient(
+    num_minibatches, minibatch_size, tmp_path
+):
+    # Seed 1's first batch holds 839 samples: 1000 minibatches of 1, or 420 of 2 and a last
+    # one of 1. A single sample's normalised advantage is 0: that minibatch trains no policy.
+    result = run_in_process(
+        "ppo.py", "--total-episodes", "40", "--num-minibatches", num_minibatches, "--runs-dir",
+        str(tmp_path), check=False,
+    )  # fmt: skip
+    assert_user_error(
+        result, f"--num-minibatches {num_minibatches} leaves a minibatch of 1 sample",
+        f"(batch size 839, minibatch size {minibatch_size})", "normalised advantage is 0",
+    )  # fmt: skip
+    unnormalised = run_in_process(
+        "ppo.py", "--total-episodes", "40", "--num-minibatches", num_minibatches, "--no-norm-adv",
+        "--update-epochs", "1", "--eval-episodes", "2", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert unnormalised.summary["env_steps"] > 839  # a raw advantage trains a minibatch of 1
+
+
+def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
+    result = interrupt_script(
+        "ppo.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT
+    )
+    assert result.stdout.startswith("[ 10%] episode=2000 global_step=")
+    assert result.returncode == 130 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    (run_dir,) = tmp_path.iterdir()
+    assert line.startswith("interrupted at global_step=") and f"{run_dir} keeps the logs" in line
+    scalars = read_scalars(run_dir)
+    assert len(scalars["charts/episodic_return"]) >= 2000 and scalars["losses/approx_kl"]

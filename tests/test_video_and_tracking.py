@@ -169,6 +169,8 @@ def test_track_offline_logs_the_run_once(name, tmp_path):
     assert os.path.basename(run_dir) in Path(offline, "logs", "debug.log").read_text()
     history = wandb_history(offline)
     for tag, logged in read_scalars(run_dir).items():
-        # each scalar once, as TensorBoard holds it
-        np.testing.assert_allclose(history[tag], [value for _, value in logged], rtol=1e-6)
+        # each scalar once, as TensorBoard holds it; W&B keeps one row a step, so of episodes
+        # that ended at the same step (in several envs at once) it keeps the last
+        last_at_step = {step: value for step, value in logged}
+        np.testing.assert_allclose(history[tag], list(last_at_step.values()), rtol=1e-6)
     assert os.listdir(os.path.join(offline, "files", "media", "videos", "eval"))  # the MP4
