@@ -493,18 +493,17 @@ if __name__ == "__main__":
             returns = advantages + old_values  # the critic's target: the lambda-return
 
             batch_size = len(returns)
-            minibatch_size = math.ceil(batch_size / args.num_minibatches)
-            if args.norm_adv and (batch_size - 1) % minibatch_size == 0:  # the last one: 1 sample
+            # Minibatches of sizes that differ by one at most: a minibatch of one sample would
+            # normalise its advantage to 0 and train no policy. Only too small a batch has one.
+            if args.norm_adv and batch_size < 2 * args.num_minibatches:
                 raise SystemExit(
-                    f"error: --num-minibatches {args.num_minibatches} leaves a minibatch of 1 "
-                    f"sample (batch size {batch_size}, minibatch size {minibatch_size}): its "
-                    "normalised advantage is 0, so it would train no policy; use fewer or "
-                    "--no-norm-adv"
+                    f"error: --num-minibatches {args.num_minibatches} leaves minibatches of 1 "
+                    f"sample (batch size {batch_size}): its normalised advantage is 0, so it "
+                    "would train no policy; use fewer or --no-norm-adv"
                 )
             for _ in range(args.update_epochs):
                 order = torch.randperm(batch_size, device=device)
-                for start in range(0, batch_size, minibatch_size):
-                    mb = order[start : start + minibatch_size]
+                for mb in order.tensor_split(min(args.num_minibatches, batch_size)):
                     loss, losses = compute_loss(
                         agent, obs[mb], actions[mb], old_log_probs[mb], old_values[mb],
                         advantages[mb], returns[mb], args,

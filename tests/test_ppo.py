@@ -290,22 +290,24 @@ def test_frozenlake_where_every_early_return_is_zero(tmp_path):
     assert len(explained) == 1 and math.isfinite(explained[0]) and explained[0] <= 1
 
 
-@pytest.mark.parametrize("num_minibatches, minibatch_size", [("1000", 1), ("420", 2)])
-def test_a_minibatch_of_one_sample_is_one_clear_line_not_a_silent_zero_gradient(
-    num_minibatches, minibatch_size, tmp_path
-):
-    # Seed 1's first batch holds 839 samples: 1000 minibatches of 1, or 420 of 2 and a last
-    # one of 1. A single sample's normalised advantage is 0: that minibatch trains no policy.
+def test_a_minibatch_of_one_sample_is_one_clear_line_not_a_silent_zero_gradient(tmp_path):
+    # Seed 1's first batch holds 839 samples: 1000 minibatches would leave some of 1 sample,
+    # whose normalised advantage is 0: such a minibatch trains no policy.
     result = run_in_process(
-        "ppo.py", "--total-episodes", "40", "--num-minibatches", num_minibatches, "--runs-dir",
+        "ppo.py", "--total-episodes", "40", "--num-minibatches", "1000", "--runs-dir",
         str(tmp_path), check=False,
     )  # fmt: skip
     assert_user_error(
-        result, f"--num-minibatches {num_minibatches} leaves a minibatch of 1 sample",
-        f"(batch size 839, minibatch size {minibatch_size})", "normalised advantage is 0",
+        result, "--num-minibatches 1000 leaves minibatches of 1 sample", "(batch size 839)",
+        "normalised advantage is 0",
     )  # fmt: skip
+    # 419 minibatches of 839 samples: 418 of 2 and one of 3, none of 1
+    fine = run_in_process("ppo.py", "--total-episodes", "20", "--num-minibatches", "419",
+                          "--update-epochs", "1", "--eval-episodes", "2", "--runs-dir",
+                          str(tmp_path))  # fmt: skip
+    assert fine.summary["env_steps"] == 839
     unnormalised = run_in_process(
-        "ppo.py", "--total-episodes", "40", "--num-minibatches", num_minibatches, "--no-norm-adv",
+        "ppo.py", "--total-episodes", "40", "--num-minibatches", "1000", "--no-norm-adv",
         "--update-epochs", "1", "--eval-episodes", "2", "--runs-dir", str(tmp_path),
     )  # fmt: skip
     assert unnormalised.summary["env_steps"] > 839  # a raw advantage trains a minibatch of 1

@@ -1,0 +1,656 @@
+"""PPO for continuous actions: ppo.py with a Gaussian policy, on MuJoCo's Hopper by default.
+
+A network gives each action dimension's mean, a state-independent parameter the log standard
+deviation (CleanRL's); the env steps the sampled action clipped to its bounds, the log-probability
+is of the unclipped one. Observations (angles, velocities) differ in scale by orders of
+magnitude and rewards of 1-3 a step over 1,000 steps would swamp the critic, so observations
+are normalised by a running mean and variance and rewards divided by the running std of the
+discounted return (WindyGrid's one-hot states and +-100 rewards needed neither). The statistics
+are Agent buffers, frozen while a batch is collected: `--save-model` keeps them, so a reloaded
+agent evaluates as the run ended (CleanRL issue 400: without them, near random). Batches are
+whole episodes, as many as filled about `num_steps` steps last time (CleanRL's 2,048 a rollout).
+"""
+
+import math
+import os
+import random
+import re
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, use CUDA when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
+    video_episodes: int = 3
+    """how many greedy episodes to record with --capture-video"""
+    env_id: str = "Hopper-v5"
+    """the id of the environment (bounded Box actions, Box observations)"""
+    total_episodes: int | None = None
+    """training episodes (the run ends with whichever budget runs out first)"""
+    total_timesteps: int | None = 1_000_000
+    """training environment steps (the run ends with whichever budget runs out first)"""
+    num_steps: int = 2048
+    """about this many steps of whole episodes for each update (by the last batch's lengths)"""
+    num_envs: int = 1
+    """environments stepped in parallel while collecting a batch"""
+    learning_rate: float = 3e-4
+    """the learning rate of the Adam optimizer (its start, with --anneal-lr)"""
+    anneal_lr: bool = True
+    """Toggle learning rate annealing (linear to 0 over the budget that ends the run)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    num_minibatches: int = 32
+    """the number of mini-batches"""
+    norm_adv: bool = True
+    """Toggles advantages normalization"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """clip the value loss as CleanRL does (off: on returns near 100 it holds V back)"""
+    target_kl: float | None = None
+    """the target KL divergence threshold: stop the update's epochs once approx_kl exceeds it"""
+    hidden_size: int = 64
+    """units in the hidden layer (the actor's, and the critic's own)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping"""
+    value_coef: float = 0.25
+    """coefficient of the value function loss"""
+    entropy_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    eval_episodes: int = 10
+    """number of greedy evaluation episodes after training"""
+    eval_interval: int = 0
+    """run a short greedy evaluation every this many environment steps (0: only after training)"""
+    interval_eval_episodes: int = 10
+    """episodes in each of those short greedy evaluations"""
+    save_model: bool = False
+    """whether to save the network's state_dict (agent.pt) into the run folder"""
+    load_model: str | None = None
+    """path of a saved agent.pt to evaluate, instead of training"""
+    runs_dir: str = "runs"
+    """the folder that holds the run folders"""
+
+
+def check_args(args: Args) -> None:
+    """One line for every flag value that would fail later, or fail silently."""
+    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
+    problems = [
+        f"{flag} must be a finite number"
+        for flag, value in flags.items()
+        if isinstance(value, float) and not math.isfinite(value)
+    ]
+    if not problems:  # nan passes every range check below (each comparison is False)
+        counts_from_zero = ("--seed", "--eval-interval")  # every other int flag counts from 1
+        problems = [
+            f"{flag} must be at least 1"
+            for flag, value in flags.items()
+            if type(value) is int and value < 1 and flag not in counts_from_zero
+        ]
+        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+        checks = {
+            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+                not plain_name or "__" in args.exp_name
+            ),
+            "set --total-episodes or --total-timesteps": not (
+                args.total_episodes or args.total_timesteps
+            ),
+            "--eval-interval must be >= 0": args.eval_interval < 0,
+            "--learning-rate must be > 0": args.learning_rate <= 0,
+            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+            "--gae-lambda must be in [0, 1]": not 0 <= args.gae_lambda <= 1,
+            "--clip-coef must be > 0": args.clip_coef <= 0,
+            "--target-kl must be > 0": args.target_kl is not None and args.target_kl <= 0,
+            "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
+            "--value-coef must be >= 0": args.value_coef < 0,
+            "--entropy-coef must be >= 0": args.entropy_coef < 0,
+            f"--load-model: no such file {args.load_model}": (
+                args.load_model is not None and not os.path.isfile(args.load_model)
+            ),
+        }
+        problems += [message for message, bad in checks.items() if bad]
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    vector_env = envs.make(env_id, num_envs=num_envs)
+    obs_space, action_space = vector_env.single_observation_space, vector_env.single_action_space
+    if not (
+        isinstance(action_space, gym.spaces.Box)
+        and action_space.is_bounded()
+        and isinstance(obs_space, gym.spaces.Box)
+    ):
+        raise SystemExit(
+            f"error: this script needs bounded Box actions and Box observations; "
+            f"{env_id} has {action_space} actions and {obs_space} observations"
+        )
+    return vector_env
+
+
+class RunningMeanStd(nn.Module):
+    """A running mean and variance, merged batch by batch (Chan et al.'s parallel formula).
+
+    Buffers, not parameters: no gradient moves them, and they are saved with the weights."""
+
+    def __init__(self, shape: tuple = ()):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))  # as Gymnasium's
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = torch.as_tensor(batch, dtype=torch.float64)
+        batch_mean, batch_var, batch_count = batch.mean(0), batch.var(0, correction=0), len(batch)
+        delta, total = batch_mean - self.mean, self.count + batch_count
+        squares = self.var * self.count + batch_var * batch_count
+        self.var.copy_((squares + delta**2 * self.count * batch_count / total) / total)
+        self.mean += delta * batch_count / total
+        self.count += batch_count
+
+
+def tanh_mlp(in_features: int, hidden_size: int, out_features: int, out_std: float):
+    """CleanRL's network: two tanh layers, orthogonal weights (gain sqrt 2, the output's
+    `out_std`), zero biases."""
+    layers = [nn.Linear(in_features, hidden_size), nn.Linear(hidden_size, hidden_size)]
+    layers.append(nn.Linear(hidden_size, out_features))
+    for layer, gain in zip(layers, [math.sqrt(2), math.sqrt(2), out_std], strict=True):
+        nn.init.orthogonal_(layer.weight, gain)
+        nn.init.zeros_(layer.bias)
+    return nn.Sequential(layers[0], nn.Tanh(), layers[1], nn.Tanh(), layers[2])
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_space: gym.Space, action_space: gym.Space, hidden_size: int):
+        super().__init__()
+        obs_dim, action_dim = int(np.prod(obs_space.shape)), int(np.prod(action_space.shape))
+        self.obs_rms = RunningMeanStd((obs_dim,))  # what the observations are normalised by
+        self.return_rms = RunningMeanStd()  # the discounted return's spread, for the rewards
+        self.actor_mean = tanh_mlp(obs_dim, hidden_size, action_dim, out_std=0.01)
+        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))  # the same in every state
+        # The critic has a network of its own (CleanRL's choice): GAE bootstraps from V, so V
+        # is in the reward's units, and in a shared trunk their scale would swamp the actor.
+        self.critic = tanh_mlp(obs_dim, hidden_size, 1, out_std=1.0)
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        obs = torch.as_tensor(obs, dtype=torch.float64, device=self.obs_rms.mean.device)
+        obs = (obs.flatten(1) - self.obs_rms.mean) / torch.sqrt(self.obs_rms.var + 1e-8)
+        return obs.clamp(-10.0, 10.0).float()
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The actions' means and log standard deviations, and V(s), at raw observations."""
+        features = self.normalize(obs)
+        mean = self.actor_mean(features)
+        log_std = self.actor_logstd + torch.zeros_like(mean)  # not a view: no_grad holds for it
+        return mean, log_std, self.critic(features).squeeze(-1)
+
+
+def budget_spent(episodes: int, steps: int, args: Args) -> float:
+    """The fraction of the run done, in whichever budget (episodes or steps) ends it first."""
+    return max(
+        episodes / (args.total_episodes or math.inf), steps / (args.total_timesteps or math.inf)
+    )
+
+
+def logs_episode(episode: int) -> bool:
+    """Whether to log the `episode`-th episode: each up to 10,000, then every 10th up to 100,000,
+    every 100th up to a million, ...: 9,000 points a decade, so a long run's log stays small."""
+    return episode % 10 ** max(0, len(str(episode)) - 4) == 0
+
+
+def sampling_rng(seed: int) -> np.random.Generator:
+    """The policy's own random stream: a child of `seed`. Seeded with `seed` itself, it would
+    draw the env's `np_random` numbers: every action would be correlated with the wind it meets."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+
+
+def numpy_actor(agent: Agent) -> dict:
+    """The policy as NumPy arrays: a batch is collected with fixed weights and statistics, and
+    a NumPy forward pass at one observation takes a tenth of torch's."""
+    with torch.no_grad():
+        linears = [module for module in agent.actor_mean if isinstance(module, nn.Linear)]
+        return {
+            "layers": [
+                (m.weight.T.double().cpu().numpy(), m.bias.double().cpu().numpy()) for m in linears
+            ],  # fmt: skip
+            "obs_mean": agent.obs_rms.mean.cpu().numpy(),
+            "obs_std": np.sqrt(agent.obs_rms.var.cpu().numpy() + 1e-8),
+            "action_std": agent.actor_logstd.exp()[0].double().cpu().numpy(),
+        }
+
+
+def sample_actions(actor: dict, obs: np.ndarray, rng, greedy: bool = False) -> np.ndarray:
+    """Actions at a batch of raw observations: the Gaussian's mean, plus noise unless greedy."""
+    x = np.clip((obs.reshape(len(obs), -1) - actor["obs_mean"]) / actor["obs_std"], -10, 10)
+    for i, (weight, bias) in enumerate(actor["layers"]):
+        x = x @ weight + bias
+        x = np.tanh(x) if i < len(actor["layers"]) - 1 else x
+    return x if greedy else x + actor["action_std"] * rng.standard_normal(x.shape)
+
+
+def collect_episodes(vector_env, agent, device, num_episodes: int, rng, greedy=False) -> dict:
+    """Run exactly `num_episodes` whole episodes from a reset, with the agent's policy sampled
+    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
+    rewards, next_obs, terminations (a terminal state reached), dones (last step of an episode,
+    terminated or truncated) and valid (a real sample), plus each episode's return, length,
+    success and end step (the number of samples in the batch when it ended).
+    """
+    action_space, num_envs = vector_env.single_action_space, vector_env.num_envs
+    actor = numpy_actor(agent)  # the policy does not change while a batch is collected
+    # Each env runs a share of the episodes fixed before any starts: keeping whichever
+    # episodes finish first instead would over-sample the short ones.
+    remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
+    active, episodes_left = remaining > 0, num_episodes
+    # The step after an episode ends only restarts that env (Gymnasium's next-step
+    # autoreset): its action is ignored, so it is no sample.
+    fresh = np.ones(num_envs, dtype=bool)
+    obs, _ = vector_env.reset()
+    steps, successes = [], []
+    while episodes_left:
+        actions = sample_actions(actor, obs, rng, greedy)  # the log-probability is of these,
+        stepped = np.clip(actions, action_space.low, action_space.high)  # the env gets these
+        next_obs, rewards, terminations, truncations, infos = vector_env.step(stepped)
+        valid = active & fresh
+        ended = terminations | truncations
+        dones = ended & valid
+        # next_obs is the real last observation of an episode: the reset comes a step later.
+        steps.append((obs, actions, rewards, next_obs, terminations & valid, dones, valid))
+        if "is_success" in infos:
+            successes.append(infos["is_success"])
+        if finished := np.count_nonzero(dones):  # envs done with their share idle till the end
+            episodes_left -= finished
+            remaining -= dones
+            active = remaining > 0
+        fresh = ~ended
+        obs = next_obs
+    keys = ("obs", "actions", "rewards", "next_obs", "terminations", "dones", "valid")
+    batch = {
+        key: np.array(column) for key, column in zip(keys, zip(*steps, strict=True), strict=True)
+    }
+    # Episode statistics: walk each env's valid steps in time order; dones split them.
+    by_env = batch["valid"].T
+    ends = np.flatnonzero(batch["dones"].T[by_env])
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    batch["episode_returns"] = np.add.reduceat(batch["rewards"].T[by_env], starts)
+    batch["episode_lengths"] = ends - starts + 1
+    samples_so_far = batch["valid"].sum(axis=1).cumsum()
+    # nonzero walks dones.T env by env, in time order: the episodes' order above
+    batch["episode_end_steps"] = samples_so_far[np.nonzero(batch["dones"].T)[1]]
+    has_success = len(successes) == len(steps)
+    batch["episode_successes"] = np.array(successes).T[by_env][ends] if has_success else None
+    return batch
+
+
+def generalized_advantages(
+    rewards, values, next_values, terminations, dones, gamma: float, gae_lambda: float
+) -> np.ndarray:
+    """GAE(lambda): A_t = sum_k (gamma lambda)^k delta_{t+k} within the episode of step t.
+
+    delta_t = r_t + gamma V(s_{t+1}) - V(s_t), with V(s_{t+1}) = 0 only past a terminal state:
+    where a time limit cut the episode (`dones` but not `terminations`) it is V of the real
+    last observation. `dones` ends the sum. Arrays are (steps, num_envs).
+    """
+    deltas = rewards + gamma * next_values * ~terminations - values
+    advantages = np.zeros(rewards.shape)
+    future = np.zeros(rewards.shape[1:])
+    for t in reversed(range(len(rewards))):
+        future = deltas[t] + gamma * gae_lambda * future * ~dones[t]
+        advantages[t] = future
+    return advantages
+
+
+def scale_rewards(rewards, dones, valid, gamma: float, return_rms: RunningMeanStd) -> np.ndarray:
+    """Rewards divided by the running std of the discounted return (CleanRL's NormalizeReward),
+    clipped to +-10. The return so far, G_t = r_t + gamma G_(t-1) within each episode, of this
+    batch's samples is merged into `return_rms` first. Arrays are (steps, num_envs)."""
+    returns, so_far = np.zeros(rewards.shape), np.zeros(rewards.shape[1:])
+    for t in range(len(rewards)):
+        so_far = rewards[t] + gamma * so_far
+        returns[t] = so_far
+        so_far = so_far * ~dones[t]
+    return_rms.update(returns[valid])
+    return np.clip(rewards / np.sqrt(return_rms.var.item() + 1e-8), -10.0, 10.0)
+
+
+def gaussian_log_prob(mean, log_std, actions) -> torch.Tensor:
+    """log N(a; mean, std), summed over the action dimensions (Normal's, without its checks)."""
+    z = (actions - mean) / log_std.exp()
+    return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def gaussian_entropy(log_std) -> torch.Tensor:
+    return (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+
+
+def normalize(x: torch.Tensor) -> torch.Tensor:
+    std, mean = torch.std_mean(x, correction=0)
+    return (x - mean) / (std + 1e-8)
+
+
+def clipped_surrogate(log_ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float):
+    """PPO's policy loss, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), and the clip fraction."""
+    ratio = log_ratio.exp()
+    clipped_ratio = ratio.clamp(1 - clip_coef, 1 + clip_coef)
+    loss = -torch.min(ratio * advantages, clipped_ratio * advantages).mean()
+    return loss, ((ratio - 1).abs() > clip_coef).float().mean()
+
+
+def approx_kl(log_ratio: torch.Tensor) -> torch.Tensor:
+    """KL(pi_old || pi) estimated from samples of pi_old: mean((r - 1) - log r), never < 0."""
+    return ((log_ratio.exp() - 1) - log_ratio).mean()
+
+
+def compute_loss(
+    agent: Agent, obs, actions, old_log_probs, old_values, advantages, returns, args: Args
+):
+    """The loss on a minibatch of samples, and the scalars to log for it."""
+    mean, log_std, values = agent(obs)
+    log_probs = gaussian_log_prob(mean, log_std, actions)
+    entropy = gaussian_entropy(log_std).mean()
+    if args.norm_adv:  # per minibatch, as CleanRL and SB3
+        advantages = normalize(advantages)
+    log_ratio = log_probs - old_log_probs
+    policy_loss, clipfrac = clipped_surrogate(log_ratio, advantages, args.clip_coef)
+    value_loss = F.mse_loss(values, returns)
+    if args.clip_vloss:  # the larger error of V and of V kept within clip_coef of the old V
+        clipped_values = old_values + (values - old_values).clamp(-args.clip_coef, args.clip_coef)
+        value_loss = torch.max((values - returns) ** 2, (clipped_values - returns) ** 2).mean()
+    loss = policy_loss + args.value_coef * value_loss - args.entropy_coef * entropy
+    losses = {
+        "losses/policy_loss": policy_loss.item(),
+        "losses/entropy": entropy.item(),
+        "losses/value_loss": value_loss.item(),
+        "losses/approx_kl": approx_kl(log_ratio.detach()).item(),
+        "losses/clipfrac": clipfrac.item(),
+    }
+    return loss, losses
+
+
+def evaluate(vector_env, agent, device, episodes: int) -> dict:
+    """The greedy policy's mean and std return, mean length and success rate (None where the env
+    reports none) over `episodes` episodes, and `returns`, the first 10,000 returns, to log;
+    1,000 episodes at a time with running sums, as envs.evaluate: memory stays flat."""
+    sums, reports_success = np.zeros(4), True  # of returns, squared returns, lengths, successes
+    logged = []
+    for first in range(0, episodes, 1000):
+        chunk = collect_episodes(vector_env, agent, device, min(1000, episodes - first), None, True)
+        returns, successes = chunk["episode_returns"], chunk["episode_successes"]
+        reports_success = reports_success and successes is not None
+        successes = successes.sum() if reports_success else 0
+        sums += [returns.sum(), (returns**2).sum(), chunk["episode_lengths"].sum(), successes]
+        logged += returns[: max(0, 10_000 - first)].tolist()
+    mean, mean_square, mean_length, success_rate = (sums / episodes).tolist()
+    return {
+        "mean_return": mean,
+        "std_return": math.sqrt(max(mean_square - mean**2, 0.0)),
+        "mean_length": mean_length,
+        "success_rate": success_rate if reports_success else None,
+        "returns": np.array(logged),
+    }
+
+
+if __name__ == "__main__":
+    # Setup: flags, environments, seeds, the run folder and its logs.
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise SystemExit("error: --track needs wandb: pip install wandb") from None
+    torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    vector_env = make_envs(args.env_id, args.num_envs)
+    eval_env = make_envs(args.env_id, args.num_envs)
+    if args.capture_video:
+        video_env = envs.make(args.env_id, render_mode="rgb_array")
+        envs.check_can_record(video_env)
+    obs_space, action_space = vector_env.single_observation_space, vector_env.single_action_space
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)  # before the network: its initial weights are drawn from it
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    vector_env.reset(seed=args.seed)
+    eval_env.reset(seed=args.seed + 10_000)  # evaluation never replays a training seed
+    rng = sampling_rng(args.seed)
+    agent = Agent(obs_space, action_space, args.hidden_size).to(device)
+    if args.load_model is not None:
+        try:  # weights_only: unpickling arbitrary objects could run arbitrary code
+            state = torch.load(args.load_model, map_location=device, weights_only=True)
+            agent.load_state_dict(state)  # strict: every weight of this network, of its shape
+        except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
+            detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
+            reason = (
+                detail[1].strip()
+                if isinstance(error, RuntimeError) and len(detail) > 1
+                else f"not a state dict saved with --save-model ({type(error).__name__})"
+            )
+            raise SystemExit(f"error: cannot load {args.load_model}: {reason}") from None
+        if not all(weight.isfinite().all() for weight in state.values()):
+            raise SystemExit(
+                f"error: cannot load {args.load_model}: it holds NaN or infinite weights"
+            )
+
+    def act(obs):  # the greedy policy at one observation, for the videos
+        action = sample_actions(numpy_actor(agent), obs[None], None, greedy=True)[0]
+        return np.clip(action, action_space.low, action_space.high)
+
+    # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
+    suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
+    while True:  # never reuse another run's folder: if this second's is taken, the next one
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
+        run_dir = os.path.join(args.runs_dir, run_name)
+        try:
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            unix_time += 1
+        except OSError as error:  # e.g. --runs-dir names a file
+            raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            config=vars(args),
+            name=run_name,
+            dir=run_dir,
+            save_code=True,
+        )
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+    # TensorBoard's add_scalar takes about 50 us, as long as a few steps here, so scalars
+    # wait in a list, written at each progress report and at least every 5 s of training.
+    scalars = deque()  # (tag, value, step)
+
+    def write_scalars():
+        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
+            writer.add_scalar(*scalars.popleft())
+        writer.flush()
+
+    episode, global_step, train_seconds = 0, 0, 0.0
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        # Training: the loop over updates, each on a batch of whole episodes.
+        # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
+        optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
+        recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
+        progress, reported_progress, evaluations = 0.0, 0.0, 0
+        mean_length = 20.0  # episodes start short: the first batch, of about num_steps / 20
+        started = last_print = time.perf_counter()
+        while args.load_model is None and progress < 1:
+            # whole episodes, as many as fill about num_steps at the last batch's mean length
+            episodes_per_batch = max(1, round(args.num_steps / mean_length))
+            num_episodes = min(episodes_per_batch, (args.total_episodes or math.inf) - episode)
+            batch = collect_episodes(vector_env, agent, device, num_episodes, rng)
+            mean_length = batch["episode_lengths"].mean()
+            if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
+                optimizer.param_groups[0]["lr"] = (1 - progress) * args.learning_rate
+            valid = batch["valid"]
+            rewards = scale_rewards(
+                batch["rewards"], batch["dones"], valid, args.gamma, agent.return_rms
+            )
+            with torch.no_grad():  # pi_old and V_old: the network as it collected the batch
+                means, log_stds, values = agent(batch["obs"].reshape(-1, *obs_space.shape))
+                _, _, next_values = agent(batch["next_obs"].reshape(-1, *obs_space.shape))
+            advantages = generalized_advantages(
+                rewards, values.view(valid.shape).cpu().numpy(),
+                next_values.view(valid.shape).cpu().numpy(), batch["terminations"], batch["dones"],
+                args.gamma, args.gae_lambda,
+            )[valid]  # fmt: skip
+            obs = torch.as_tensor(batch["obs"][valid], device=device)
+            actions = torch.as_tensor(batch["actions"][valid], dtype=torch.float32, device=device)
+            is_sample = torch.as_tensor(valid.ravel(), device=device)
+            old_log_probs = gaussian_log_prob(means[is_sample], log_stds[is_sample], actions)
+            old_values = values[is_sample]
+            advantages = torch.as_tensor(advantages, dtype=torch.float32, device=device)
+            returns = advantages + old_values  # the critic's target: the lambda-return
+
+            batch_size = len(returns)
+            # Minibatches of sizes that differ by one at most: a minibatch of one sample would
+            # normalise its advantage to 0 and train no policy. Only too small a batch has one.
+            if args.norm_adv and batch_size < 2 * args.num_minibatches:
+                raise SystemExit(
+                    f"error: --num-minibatches {args.num_minibatches} leaves minibatches of 1 "
+                    f"sample (batch size {batch_size}): its normalised advantage is 0, so it "
+                    "would train no policy; use fewer or --no-norm-adv"
+                )
+            for _ in range(args.update_epochs):
+                order = torch.randperm(batch_size, device=device)
+                for mb in order.tensor_split(min(args.num_minibatches, batch_size)):
+                    loss, losses = compute_loss(
+                        agent, obs[mb], actions[mb], old_log_probs[mb], old_values[mb],
+                        advantages[mb], returns[mb], args,
+                    )  # fmt: skip
+
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and losses["losses/approx_kl"] > args.target_kl:
+                    break  # the policy moved too far from the one that collected the batch
+
+            return_var = returns.var(correction=0).item()  # how much of it the old critic explained
+            unexplained = (returns - old_values).var(correction=0).item()
+            losses["losses/explained_variance"] = (
+                1 - unexplained / return_var if return_var else math.nan
+            )
+            losses["charts/learning_rate"] = optimizer.param_groups[0]["lr"]
+            agent.obs_rms.update(batch["obs"][valid])  # after the update, which used the old ones
+
+            end_steps = global_step + batch["episode_end_steps"]
+            for i in np.argsort(end_steps, kind="stable"):  # each episode at the step it ended
+                episode, step = episode + 1, end_steps[i]
+                episode_return = batch["episode_returns"][i]
+                recent_returns.append(episode_return)
+                if logs_episode(episode):
+                    scalars.append(("charts/episodic_return", episode_return, step))
+                    scalars.append(("charts/episodic_length", batch["episode_lengths"][i], step))
+            global_step += int(valid.sum())
+            scalars += [(tag, value, global_step) for tag, value in losses.items()]
+
+            progress = budget_spent(episode, global_step, args)
+            report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
+            evaluate_now = args.eval_interval and global_step // args.eval_interval > evaluations
+            if report or evaluate_now or time.perf_counter() - started >= 5.0:
+                train_seconds += time.perf_counter() - started
+                sps = int(global_step / train_seconds)
+                scalars.append(("charts/SPS", sps, global_step))
+                if evaluate_now:
+                    evaluations = global_step // args.eval_interval
+                    greedy = evaluate(eval_env, agent, device, args.interval_eval_episodes)
+                    scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    scalars.append(("charts/train_seconds", train_seconds, global_step))
+                if report or time.perf_counter() - last_print >= 30.0:
+                    reported_progress, last_print = progress, time.perf_counter()
+                    print(
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"entropy={losses['losses/entropy']:.3f} SPS={sps}"
+                    )
+                write_scalars()
+                started = time.perf_counter()
+
+        # Evaluation: the greedy policy, the mean action, with the statistics frozen.
+        evaluation = evaluate(eval_env, agent, device, args.eval_episodes)
+        for episode, episode_return in enumerate(evaluation["returns"]):
+            scalars.append(("eval/episodic_return", episode_return, episode))
+        summary = {"eval_mean_return": evaluation["mean_return"]}
+        if evaluation["success_rate"] is not None:
+            summary["eval_success_rate"] = evaluation["success_rate"]
+            scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        print(
+            f"greedy evaluation, {args.eval_episodes} episodes: mean return "
+            f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
+            f"mean length {evaluation['mean_length']:.1f}"
+        )
+        write_scalars()
+
+        if args.capture_video:
+            video_dir = os.path.join(run_dir, "videos")
+            paths = envs.record_episodes(
+                video_env, act, video_dir, args.video_episodes, args.seed + 10_000, writer
+            )
+            if args.track:
+                wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
+            print(f"{len(paths)} videos in {video_dir}")
+        if args.save_model:
+            torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
+            print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+
+    except KeyboardInterrupt:
+        write_scalars()
+        print(
+            f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    vector_env.close()
+    eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    summary.update(train_seconds=train_seconds, env_steps=global_step)
+    pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+    print("summary", *pairs, f"run_dir={run_dir}")

@@ -1,0 +1,137 @@
+"""PPO for continuous actions: the Gaussian, the normalisers, save and load, the script."""
+
+import math
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from scripttools import assert_user_error, read_scalars, run_in_process
+
+import ppo
+import ppo_continuous_action as pca
+
+
+def test_gaussian_log_prob_and_entropy_match_torch_distributions():
+    torch.manual_seed(0)
+    mean, log_std = torch.randn(5, 3), torch.randn(1, 3).expand(5, 3)
+    actions = torch.randn(5, 3) * 2
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    torch.testing.assert_close(
+        pca.gaussian_log_prob(mean, log_std, actions), normal.log_prob(actions).sum(-1)
+    )
+    torch.testing.assert_close(pca.gaussian_entropy(log_std), normal.entropy().sum(-1))
+
+
+def test_running_normaliser_merged_from_batches_equals_numpy_over_the_stream():
+    rng = np.random.default_rng(0)
+    stream = rng.normal(3.0, 2.0, size=(1000, 4)) * [1, 10, 0.1, 1]
+    rms = pca.RunningMeanStd((4,))
+    for batch in np.split(stream, [1, 7, 300, 301, 650]):  # batches of uneven sizes
+        rms.update(batch)
+    # the prior (count 1e-4, mean 0, var 1) weighs next to nothing against 1000 samples: a
+    # relative 2.5e-6 on the dimension of variance 0.04
+    np.testing.assert_allclose(rms.mean.numpy(), stream.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(rms.var.numpy(), stream.var(0), rtol=1e-5)
+    assert rms.count.item() == pytest.approx(1000, abs=1e-3)
+
+
+def test_reward_scaling_divides_by_the_spread_of_the_discounted_return():
+    # two envs; env 0 ends an episode at t = 1 (its reset step t = 2 is no sample)
+    rewards = np.array([[1.0, 2.0], [1.0, 2.0], [0.0, 2.0], [1.0, 2.0]])
+    dones = np.array([[False, False], [True, False], [False, False], [False, True]])
+    valid = np.array([[True, True], [True, True], [False, True], [True, True]])
+    rms = pca.RunningMeanStd(())
+    scaled = pca.scale_rewards(rewards, dones, valid, 0.5, rms)
+    # discounted returns so far, restarted after each episode's end: env 0 1, 1.5, -, 1;
+    # env 1 2, 3, 3.5, 3.75
+    returns = np.array([1.0, 1.5, 1.0, 2.0, 3.0, 3.5, 3.75])
+    assert rms.var.item() == pytest.approx(returns.var(), rel=1e-3)
+    np.testing.assert_allclose(scaled, rewards / math.sqrt(rms.var.item() + 1e-8), rtol=1e-6)
+
+
+def test_the_truncation_bootstrap_is_ppo_s():
+    assert pca.generalized_advantages is not None
+    rewards, values = np.array([[1.0]]), np.array([[2.0]])
+    cut = pca.generalized_advantages(
+        rewards, values, np.array([[4.0]]), np.array([[False]]), np.array([[True]]), 0.5, 0.5
+    )
+    assert cut[0, 0] == 1 + 0.5 * 4 - 2  # a time limit is no terminal state: V(s') counts
+    np.testing.assert_allclose(
+        cut, ppo.generalized_advantages(rewards, values, np.array([[4.0]]),
+                                        np.array([[False]]), np.array([[True]]), 0.5, 0.5),
+    )  # fmt: skip
+
+
+def test_actions_are_sampled_unclipped_and_stepped_clipped():
+    space = gym.spaces.Box(-1.0, 1.0, (2,))
+    agent = pca.Agent(gym.spaces.Box(-np.inf, np.inf, (3,)), space, 8)
+    with torch.no_grad():
+        agent.actor_logstd.fill_(math.log(5.0))  # wide: most samples fall outside [-1, 1]
+    rng = np.random.default_rng(0)
+    actions = pca.sample_actions(pca.numpy_actor(agent), np.zeros((1000, 3)), rng)
+    assert np.abs(actions).max() > 1.5  # the log-probability is of these
+    stepped = np.clip(actions, space.low, space.high)
+    assert np.abs(stepped).max() <= 1.0
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    flags = ["--env-id", "InvertedPendulum-v5", "--total-timesteps", "3000", "--num-steps",
+             "500", "--eval-episodes", "3", "--seed", "2", "--runs-dir", str(runs)]  # fmt: skip
+    trained = run_in_process("ppo_continuous_action.py", *flags, "--save-model")
+    model = os.path.join(trained.summary["run_dir"], "agent.pt")
+    reloaded = run_in_process("ppo_continuous_action.py", *flags, "--load-model", model)
+    return trained, reloaded
+
+
+def test_script_end_to_end(small_run):
+    trained, _ = small_run
+    summary = trained.summary
+    assert list(summary) == ["eval_mean_return", "train_seconds", "env_steps", "run_dir"]
+    assert 3000 <= summary["env_steps"] < 3000 + 1000
+    scalars = read_scalars(summary["run_dir"])
+    assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
+    losses = ["policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"]
+    for tag in [*(f"losses/{name}" for name in losses), "charts/learning_rate"]:
+        assert scalars[tag], tag
+    evals = [v for _, v in scalars["eval/episodic_return"]]
+    assert len(evals) == 3 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
+
+
+def test_the_saved_model_holds_the_normalisation_and_evaluates_to_the_same_return(small_run):
+    trained, reloaded = small_run
+    state = torch.load(os.path.join(trained.summary["run_dir"], "agent.pt"), weights_only=True)
+    assert state["obs_rms.count"].item() > 1000  # the statistics the agent was trained with
+    assert reloaded.summary["env_steps"] == 0 and reloaded.summary["run_dir"].endswith("-eval")
+    assert reloaded.summary["eval_mean_return"] == pytest.approx(
+        trained.summary["eval_mean_return"], abs=1e-6
+    )
+
+
+def test_pendulum_runs_and_the_same_seed_gives_the_same_numbers(tmp_path):
+    flags = ["--env-id", "Pendulum-v1", "--total-timesteps", "1000", "--num-steps", "400",
+             "--eval-episodes", "2", "--runs-dir", str(tmp_path)]  # fmt: skip
+    first, second = (run_in_process("ppo_continuous_action.py", *flags) for _ in range(2))
+    logs = [read_scalars(r.summary["run_dir"]) for r in (first, second)]
+    for tag in ["charts/episodic_return", "losses/policy_loss", "losses/approx_kl"]:
+        assert logs[0][tag] == logs[1][tag]
+    assert first.summary["eval_mean_return"] == second.summary["eval_mean_return"]
+
+
+def test_bad_input_is_one_clear_line(tmp_path):
+    cases = [
+        (["--env-id", "CartPole-v1"], ["bounded Box actions", "CartPole-v1", "Discrete"]),
+        (["--num-steps", "0"], ["--num-steps must be at least 1"]),
+        (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
+        (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),
+        (["--load-model", "missing.pt"], ["no such file"]),
+    ]
+    runs = tmp_path / "runs"
+    for flags, fragments in cases:
+        result = run_in_process("ppo_continuous_action.py", *flags, "--runs-dir", str(runs),
+                                check=False)  # fmt: skip
+        assert_user_error(result, *fragments)
+    assert not runs.exists()
