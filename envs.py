@@ -401,6 +401,12 @@ def check_can_record(env: gym.Env) -> None:
         env.render()  # classic-control envs need pygame, MuJoCo ones a working GL backend
     except (ImportError, gym.error.DependencyNotInstalled) as error:
         raise SystemExit(f"error: --capture-video: {error}") from None
+    except Exception as error:  # e.g. MuJoCo's FatalError where no OpenGL context can be made
+        raise SystemExit(
+            f"error: --capture-video: cannot render {env.spec.id if env.spec else env}: "
+            f"{str(error).splitlines()[0]} (MuJoCo without a display needs MUJOCO_GL=egl or "
+            "osmesa)"
+        ) from None
 
 
 def record_episodes(env: gym.Env, act, video_dir: str, episodes: int, seed: int, writer=None):

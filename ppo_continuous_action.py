@@ -433,6 +433,8 @@ if __name__ == "__main__":
             raise SystemExit("error: --track needs wandb: pip install wandb") from None
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.capture_video:  # MuJoCo reads it when first imported: render off-screen, no display
+        os.environ.setdefault("MUJOCO_GL", "egl")
     vector_env = make_envs(args.env_id, args.num_envs)
     eval_env = make_envs(args.env_id, args.num_envs)
     if args.capture_video:
