@@ -4,7 +4,6 @@ import importlib.util
 import os
 import signal
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch

@@ -23,7 +23,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import envs
 
 SCRIPTS = ["qlearning_tabular", "reinforce", "a2c", "ppo"]  # tests/test_dqn.py has dqn.py's
-ALL_SCRIPTS = [*SCRIPTS, "dqn"]
+ALL_SCRIPTS = [*SCRIPTS, "dqn", "ppo_continuous_action"]
 SHORT = {
     "qlearning_tabular": ["--total-episodes", "300"],
     "reinforce": ["--total-episodes", "100"],
@@ -144,7 +144,9 @@ def test_a_classic_control_video_without_pygame_is_one_clear_line(tmp_path, monk
 
 
 TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
-               "dqn": ["--total-timesteps", "600", "--learning-starts", "100"]}  # fmt: skip
+               "dqn": ["--total-timesteps", "600", "--learning-starts", "100"],
+               "ppo_continuous_action": ["--env-id", "InvertedPendulum-v5", "--total-timesteps",
+                                         "1000", "--num-steps", "500"]}  # fmt: skip
 
 
 @pytest.mark.parametrize("name", ALL_SCRIPTS)
