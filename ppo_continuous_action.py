@@ -515,8 +515,11 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         # Training: the loop over updates, each on a batch of whole episodes.
-        # fused: one kernel for all parameters rather than one per tensor, a fifth of an update here
-        optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, fused=True)
+        # fused: one kernel for all parameters; eps as CleanRL's (at 1e-8, 2 of 5 Hopper seeds
+        # stuck near a return of 1,000)
+        optimizer = torch.optim.Adam(
+            agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True
+        )
         recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
         progress, reported_progress, evaluations = 0.0, 0.0, 0
         mean_length = 20.0  # episodes start short: the first batch, of about num_steps / 20
