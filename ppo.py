@@ -453,8 +453,9 @@ if __name__ == "__main__":
     scalars = deque()  # (tag, value, step)
 
     def write_scalars():
-        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
-            writer.add_scalar(*scalars.popleft())
+        while scalars:  # each removed once written: an interrupt mid-way loses none
+            writer.add_scalar(*scalars[0])
+            scalars.popleft()
         writer.flush()
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0

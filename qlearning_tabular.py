@@ -187,7 +187,7 @@ def run_episode(env: gym.Env, q_table, epsilon: float, global_step: int, abs_td_
     episode's return, length and mean |TD error|. (A function: CPython reads locals faster
     than the main block's globals.)"""
     num_actions, learning_rate, gamma = len(q_table[0]), args.learning_rate, args.gamma
-    max_steps = (args.total_timesteps or math.inf) - global_step
+    max_steps = (args.total_timesteps or sys.maxsize) - global_step  # an int: a faster compare
     obs, _ = env.reset()
     episode_return, length, total_abs_td, done = 0.0, 0, 0.0, False
     while not done and length < max_steps:
@@ -200,8 +200,9 @@ def run_episode(env: gym.Env, q_table, epsilon: float, global_step: int, abs_td_
         td_error = q_learning_update(
             q_table, obs, action, reward, next_obs, terminated, learning_rate, gamma
         )
-        abs_td_errors.append(abs(td_error))
-        total_abs_td += abs(td_error)
+        abs_td_error = abs(td_error)
+        abs_td_errors.append(abs_td_error)
+        total_abs_td += abs_td_error
         episode_return, length = episode_return + reward, length + 1
         obs, done = next_obs, terminated or truncated
     return episode_return, length, total_abs_td / length
@@ -284,8 +285,9 @@ if __name__ == "__main__":
     scalars = deque()  # (tag, value, step)
 
     def write_scalars():
-        while scalars:  # popped one by one: an interrupt mid-way writes none of them twice
-            writer.add_scalar(*scalars.popleft())
+        while scalars:  # each removed once written: an interrupt mid-way loses none
+            writer.add_scalar(*scalars[0])
+            scalars.popleft()
         writer.flush()
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
