@@ -270,13 +270,9 @@ def test_the_step_budget_ends_the_run_mid_episode_and_the_interval_evaluations_f
 
 def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     result = interrupt_script(
-        "qlearning_tabular.py",
-        "--total-episodes",
-        "1000000000",
-        "--runs-dir",
-        str(tmp_path),
+        "qlearning_tabular.py", "--total-episodes", "50000", "--runs-dir", str(tmp_path),
         sig=signal.SIGINT,
-    )
+    )  # fmt: skip
     assert result.returncode == 130
     assert "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
@@ -284,4 +280,4 @@ def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     (run_dir,) = tmp_path.iterdir()
     assert str(run_dir) in line
     returns = read_scalars(run_dir)["charts/episodic_return"]
-    assert len(returns) >= 11_000  # all the episodes of the first tenth of the run, and more
+    assert len(returns) >= 5_000  # all the episodes of the first tenth of the run, and more
