@@ -76,10 +76,10 @@ class Args:
         str | None, tyro.conf.arg(metavar="FOLDER", help_behavior_hint="(default: the Hub's own)")
     ] = None
     """Hugging Face cache folder; with HF_HUB_OFFLINE=1 only it is read"""
-    context: int = 20
-    """context length K: timesteps the model sees (the checkpoint was trained with 20)"""
-    return_scale: float = 1000.0
-    """returns-to-go are divided by this before they enter the model"""
+    context: int | None = None
+    """context length K: timesteps the model sees (default: the model's own, else 20)"""
+    return_scale: float | None = None
+    """returns-to-go are divided by this (default: the model's own, else 1000)"""
     horizon: int = 120
     """open loop: compare predicted and recorded actions over the first this many steps"""
     low_min_length: int = 150
@@ -139,8 +139,9 @@ def check_args(args):
              or "__" in args.exp_name,
              '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")'),
             (not 0 <= args.seed <= SEED_MAX, "--seed must be in [0, 2**32 - 1]"),
-            (args.context < 1, "--context must be at least 1"),
-            (args.return_scale <= 0, "--return-scale must be > 0"),
+            (args.context is not None and args.context < 1, "--context must be at least 1"),
+            (args.return_scale is not None and args.return_scale <= 0,
+             "--return-scale must be > 0"),
             (args.horizon < 1, "--horizon must be at least 1"),
             (args.episodes < 1, "--episodes must be at least 1"),
             (not args.target_return, "--target-return needs at least one value"),
@@ -718,9 +719,23 @@ if __name__ == "__main__":
 
     model = load_model(args.model, args.cache_dir).to(device).eval()
     cfg = model.config
+    # A model from decision_transformer_train.py carries its K and return scale (the Hub
+    # checkpoint does not: it was trained with 20 and 1000).
+    args.context = args.context or getattr(cfg, "context", 20)
+    args.return_scale = args.return_scale or getattr(cfg, "return_scale", 1000.0)
     trajectories = load_dataset(args.dataset, args.dataset_repo, args.cache_dir)
     # Every check that can fail comes before the run folder: a refused run leaves nothing.
     check_dataset(trajectories, cfg.state_dim, cfg.act_dim)
+    if hasattr(cfg, "state_mean"):  # the statistics the model was trained with
+        state_mean, state_std = (
+            np.array(x, dtype=np.float32) for x in (cfg.state_mean, cfg.state_std)
+        )
+        if state_mean.shape != (cfg.state_dim,) or state_std.shape != (cfg.state_dim,):
+            raise SystemExit(
+                f"error: {args.model}: its state_mean and state_std are not of size {cfg.state_dim}"
+            )
+    else:  # as the Hub checkpoint was trained: by the dataset's
+        state_mean, state_std = state_stats(trajectories)
     returns = np.array([np.sum(t["rewards"]) for t in trajectories])
     lengths = np.array([np.asarray(t["rewards"]).size for t in trajectories])
     best, low = select_trajectories(returns, lengths, args.low_min_length)
@@ -785,7 +800,6 @@ if __name__ == "__main__":
     )
     for key, value in stats.items():
         writer.add_scalar(f"dataset/{key}", value, 0)
-    state_mean, state_std = state_stats(trajectories)
 
     def inputs_of(i):
         return trajectory_inputs(

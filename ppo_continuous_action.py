@@ -13,6 +13,7 @@ whole episodes, as many as filled about `num_steps` steps last time (CleanRL's 2
 
 import math
 import os
+import pickle
 import random
 import re
 import signal
@@ -100,6 +101,8 @@ class Args:
     """whether to save the network's state_dict (agent.pt) into the run folder"""
     load_model: str | None = None
     """path of a saved agent.pt to evaluate, instead of training"""
+    save_dataset: str | None = None
+    """write every training episode to this new pickle, in the D4RL layout (offline RL data)"""
     runs_dir: str = "runs"
     """the folder that holds the run folders"""
 
@@ -140,7 +143,16 @@ def check_args(args: Args) -> None:
             f"--load-model: no such file {args.load_model}": (
                 args.load_model is not None and not os.path.isfile(args.load_model)
             ),
+            "--save-dataset keeps training episodes: --load-model trains none": (
+                args.save_dataset is not None and args.load_model is not None
+            ),
         }
+        if args.save_dataset is not None:  # never overwrite data, never lose it at the end
+            folder = os.path.dirname(os.path.abspath(args.save_dataset))
+            checks[f"--save-dataset: {args.save_dataset} exists; name a new file"] = (
+                os.path.lexists(args.save_dataset)
+            )
+            checks[f"--save-dataset: no such folder {folder}"] = not os.path.isdir(folder)
         problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
@@ -312,6 +324,39 @@ def collect_episodes(vector_env, agent, device, num_episodes: int, rng, greedy=F
     has_success = len(successes) == len(steps)
     batch["episode_successes"] = np.array(successes).T[by_env][ends] if has_success else None
     return batch
+
+
+def d4rl_trajectories(batch: dict, action_space: gym.spaces.Box) -> list[dict]:
+    """The batch's episodes in D4RL's layout, one dict each, in `episode_returns`' order: raw
+    `observations` and `next_observations`, `actions` as the env stepped them (clipped),
+    `rewards`, `terminals` (a terminal state reached) and `timeouts` (cut by the time limit,
+    which is no terminal state)."""
+    by_env = batch["valid"].T  # each env's real samples in time order, as episode statistics
+    columns = {
+        "observations": batch["obs"],
+        "next_observations": batch["next_obs"],
+        "actions": np.clip(batch["actions"], action_space.low, action_space.high),
+        "rewards": batch["rewards"],
+        "terminals": batch["terminations"],
+    }
+    flat = {key: np.swapaxes(column, 0, 1)[by_env] for key, column in columns.items()}
+    ends = np.flatnonzero(batch["dones"].T[by_env]) + 1
+    trajectories = []
+    for start, end in zip(np.concatenate(([0], ends[:-1])), ends, strict=True):
+        episode = {key: column[start:end] for key, column in flat.items()}
+        trajectory = {key: value.astype(np.float32) for key, value in episode.items()}
+        trajectory["terminals"] = episode["terminals"].astype(bool)
+        trajectory["timeouts"] = np.zeros(end - start, dtype=bool)
+        trajectory["timeouts"][-1] = not trajectory["terminals"][-1]
+        trajectories.append(trajectory)
+    return trajectories
+
+
+def save_dataset(trajectories: list[dict], path: str) -> None:
+    """Pickle the trajectories to `path` whole or not at all: written beside it, then renamed."""
+    with open(path + ".partial", "wb") as f:
+        pickle.dump(trajectories, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(path + ".partial", path)
 
 
 def generalized_advantages(
@@ -511,6 +556,7 @@ if __name__ == "__main__":
         writer.flush()
 
     episode, global_step, train_seconds = 0, 0, 0.0
+    dataset = []  # with --save-dataset: it grows with the run, as the file it becomes
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -531,6 +577,8 @@ if __name__ == "__main__":
             num_episodes = min(episodes_per_batch, (args.total_episodes or math.inf) - episode)
             batch = collect_episodes(vector_env, agent, device, num_episodes, rng)
             mean_length = batch["episode_lengths"].mean()
+            if args.save_dataset is not None:
+                dataset += d4rl_trajectories(batch, action_space)
             if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
                 optimizer.param_groups[0]["lr"] = (1 - progress) * args.learning_rate
             valid = batch["valid"]
@@ -618,6 +666,11 @@ if __name__ == "__main__":
                 write_scalars()
                 started = time.perf_counter()
 
+        if args.save_dataset is not None:
+            save_dataset(dataset, args.save_dataset)
+            steps = sum(len(t["rewards"]) for t in dataset)
+            print(f"dataset: {len(dataset)} episodes, {steps} steps in {args.save_dataset}")
+
         # Evaluation: the greedy policy, the mean action, with the statistics frozen.
         evaluation = evaluate(eval_env, agent, device, args.eval_episodes)
         for episode, episode_return in enumerate(evaluation["returns"]):
@@ -647,6 +700,9 @@ if __name__ == "__main__":
 
     except KeyboardInterrupt:
         write_scalars()
+        if args.save_dataset is not None and not os.path.exists(args.save_dataset):
+            save_dataset(dataset, args.save_dataset)  # the episodes completed so far
+            print(f"{args.save_dataset} keeps the {len(dataset)} episodes so far", file=sys.stderr)
         print(
             f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
             file=sys.stderr,
