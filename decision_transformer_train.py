@@ -92,6 +92,8 @@ class Args:
     """the env's time limit in the closed loop; later timesteps share the last embedding"""
     precision: Literal["bf16", "fp32"] = "bf16"
     """bf16: autocast the forward and backward to bfloat16 (AMX on recent CPUs); fp32: none"""
+    attn_implementation: Literal["eager", "sdpa"] = "eager"
+    """attention: GPT-2's own matmuls (faster here under bf16) or torch's scaled_dot_product"""
     threads: int | None = None
     """torch's CPU threads (default: PyTorch's own, one per core)"""
     target_return: tuple[float, ...] = (3600.0, 1800.0)
@@ -267,6 +269,7 @@ def make_model(state_dim: int, act_dim: int, args: Args) -> DecisionTransformerM
         attn_pdrop=args.dropout,
         max_ep_len=args.max_episode_steps,
         action_tanh=True,
+        attn_implementation=args.attn_implementation,
     )
     return DecisionTransformerModel(config)
 
