@@ -406,10 +406,6 @@ if __name__ == "__main__":
         f"{len(data['lengths'])} trajectories, {len(data['rtg'])} steps; return median "
         f"{np.median(episode_returns):.1f}, max {episode_returns.max():.1f}"
     )
-    print(
-        f"dataset {args.dataset}: {dataset_summary}; model "
-        f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters"
-    )
 
     unix_time = int(time.time())
     while True:  # never reuse another run's folder: if this second's is taken, the next one
@@ -464,6 +460,10 @@ if __name__ == "__main__":
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
+        print(
+            f"dataset {args.dataset}: {dataset_summary}; model "
+            f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters"
+        )
         # Training: the loop over gradient steps, each on a fresh batch of windows.
         loss_sum, losses_summed = torch.zeros(()), 0  # no .item() a step: it would sync
         started = last_print = time.perf_counter()
@@ -553,7 +553,7 @@ if __name__ == "__main__":
         kept = "logs written so far"
         if args.save_model and update and not os.path.isdir(model_dir):
             model.save_pretrained(model_dir)
-            kept += f", and the model at update {update} in {model_dir}"
+            kept += f", and the model at that update in {model_dir}"
         print(f"interrupted at update={update}: {run_dir} keeps the {kept}", file=sys.stderr)
         raise SystemExit(130) from None
     eval_envs.close()

@@ -91,9 +91,12 @@ def assert_user_error(result: subprocess.CompletedProcess, *fragments: str) -> N
         assert fragment in lines[0], lines[0]
 
 
-def interrupt_script(script: str, *args: str, sig=signal.SIGINT) -> subprocess.CompletedProcess:
-    """Start `python script args...`, send `sig` once it prints its first progress line, and
-    return what it printed and its exit status (a real process: signals need one)."""
+def interrupt_script(
+    script: str, *args: str, sig=signal.SIGINT, wait_for: str = ""
+) -> subprocess.CompletedProcess:
+    """Start `python script args...`, send `sig` once it prints its first line (that starts
+    with `wait_for`), and return what it printed and its exit status (a real process: signals
+    need one)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     process = subprocess.Popen(
         [sys.executable, str(ROOT / script), *args],
@@ -104,6 +107,8 @@ def interrupt_script(script: str, *args: str, sig=signal.SIGINT) -> subprocess.C
         env=env,
     )
     first_line = process.stdout.readline()
+    while not first_line.splitlines()[-1].startswith(wait_for):
+        first_line += process.stdout.readline()
     process.send_signal(sig)
     stdout, stderr = process.communicate(timeout=120)
     return subprocess.CompletedProcess(

@@ -4,12 +4,13 @@ data is one line. And ppo_continuous_action.py --save-dataset, which makes such 
 
 import os
 import pickle
+import signal
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import assert_user_error, read_scalars, run_in_process
+from scripttools import assert_user_error, interrupt_script, read_scalars, run_in_process
 from transformers.utils import logging as transformers_logging
 
 import decision_transformer_eval
@@ -382,3 +383,18 @@ def test_unreachable_hub_dataset_is_one_error_line(monkeypatch):
 )
 def test_bad_arguments_are_one_error_line(argv, message):
     assert_user_error(run_in_process(SCRIPT, *argv, check=False), message)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig):
+    args = ["--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY, *TINY_EVAL]
+    result = interrupt_script(SCRIPT, *args, "--total-updates", "2000", sig=sig, wait_for="[")
+    assert result.returncode == 130, result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert result.stderr.strip() == (
+        f"interrupted at update={result.stderr.split('update=')[1].split(':')[0]}: {run_dir} "
+        f"keeps the logs written so far, and the model at that update in {run_dir / 'model'}"
+    )
+    assert read_scalars(run_dir)["losses/action_mse"]  # the first tenth's was written
+    model = decision_transformer_eval.load_model(str(run_dir / "model"))
+    assert model.config.context == 5
