@@ -5,12 +5,22 @@ data is one line. And ppo_continuous_action.py --save-dataset, which makes such 
 import os
 import pickle
 import signal
+import sys
+from pathlib import Path
 
 import gymnasium as gym
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
-from scripttools import assert_user_error, interrupt_script, read_scalars, run_in_process
+from scripttools import (
+    assert_user_error,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+    run_script,
+    wandb_history,
+)
 from transformers.utils import logging as transformers_logging
 
 import decision_transformer_eval
@@ -398,3 +408,54 @@ def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig):
     assert read_scalars(run_dir)["losses/action_mse"]  # the first tenth's was written
     model = decision_transformer_eval.load_model(str(run_dir / "model"))
     assert model.config.context == 5
+
+
+def test_missing_wandb_or_moviepy_is_one_line_before_any_run(trained, tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    args = ["--dataset", trained["dataset"], "--runs-dir", str(runs)]
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
+    assert_user_error(run_in_process(SCRIPT, *args, "--track", check=False), "pip install wandb")
+    monkeypatch.setitem(sys.modules, "moviepy", None)
+    result = run_in_process(SCRIPT, *args, "--capture-video", check=False)
+    assert_user_error(result, "--capture-video", "moviepy")
+    assert not runs.exists()
+
+
+def test_track_and_capture_video_log_the_run_once(trained, tmp_path):
+    # a subprocess: wandb patches TensorBoard's writer for the rest of the process
+    os.environ["WANDB_MODE"] = "offline"
+    try:
+        result = run_script(
+            SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY,
+            *TINY_EVAL, "--total-updates", "20", "--track", "--capture-video",
+            "--video-episodes", "1",
+        )  # fmt: skip
+    finally:
+        del os.environ["WANDB_MODE"]
+    run_dir = Path(result.summary["run_dir"])
+    assert len(list(tmp_path.rglob("*tfevents*"))) == 1
+    (offline,) = (run_dir / "wandb").glob("offline-*")
+    history = wandb_history(str(offline))
+    for tag, logged in read_scalars(run_dir).items():
+        last_at_step = {step: value for step, value in logged}
+        np.testing.assert_allclose(history[tag], list(last_at_step.values()), rtol=1e-6)
+    (video,) = (run_dir / "videos").glob("*.mp4")
+    frames = iio.imread(video)
+    assert frames.ndim == 4 and len(frames) >= 2  # the reset frame, then one per step
+    assert list((offline / "files" / "media" / "videos" / "eval").iterdir())
+
+
+def test_an_interrupted_ppo_run_keeps_the_episodes_so_far(tmp_path):
+    path = tmp_path / "partial.pkl"
+    result = interrupt_script(
+        "ppo_continuous_action.py", "--total-timesteps", "200000", "--save-dataset", str(path),
+        "--runs-dir", str(tmp_path / "runs"),
+    )  # fmt: skip
+    assert result.returncode == 130, result.stderr
+    with open(path, "rb") as f:
+        trajectories = pickle.load(f)
+    assert f"{path} keeps the {len(trajectories)} episodes so far" in result.stderr
+    assert check_trajectories(trajectories) == (11, 3)
+    steps = int(result.stderr.split("global_step=")[1].split(":")[0])
+    assert sum(len(t["rewards"]) for t in trajectories) >= steps  # the batch in hand too
+    assert not os.path.exists(f"{path}.partial")
