@@ -138,6 +138,10 @@ def check_args(args: Args) -> None:
                 not plain_name or "__" in args.exp_name
             ),
             "--eval-interval must be >= 0": args.eval_interval < 0,
+            # the evaluation script's, and the D4RL normalised score's, references are Hopper's
+            f"--env-id must be a Hopper version, got {args.env_id}": not args.env_id.startswith(
+                "Hopper-"
+            ),
             "--hidden-size must be a multiple of --n-head": args.hidden_size % args.n_head != 0,
             "--dropout must be in [0, 1)": not 0 <= args.dropout < 1,
             "--learning-rate must be > 0": args.learning_rate <= 0,

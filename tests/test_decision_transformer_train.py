@@ -389,6 +389,7 @@ def test_unreachable_hub_dataset_is_one_error_line(monkeypatch):
         (["--seed", "-1"], "--seed must be in"),
         (["--exp-name", "a/b"], "--exp-name must be one plain folder name"),
         (["--eval-interval", "-5"], "--eval-interval must be >= 0"),
+        (["--env-id", "Walker2d-v5"], "--env-id must be a Hopper version"),
     ],
 )
 def test_bad_arguments_are_one_error_line(argv, message):
