@@ -76,10 +76,16 @@ class Args:
         str | None, tyro.conf.arg(metavar="FOLDER", help_behavior_hint="(default: the Hub's own)")
     ] = None
     """Hugging Face cache folder; with HF_HUB_OFFLINE=1 only it is read"""
-    context: int | None = None
-    """context length K: timesteps the model sees (default: the model's own, else 20)"""
-    return_scale: float | None = None
-    """returns-to-go are divided by this (default: the model's own, else 1000)"""
+    context: Annotated[
+        int | None,
+        tyro.conf.arg(metavar="INT", help_behavior_hint="(default: the model's own, else 20)"),
+    ] = None
+    """context length K: timesteps the model sees"""
+    return_scale: Annotated[
+        float | None,
+        tyro.conf.arg(metavar="FLOAT", help_behavior_hint="(default: the model's own, else 1000)"),
+    ] = None
+    """returns-to-go are divided by this before they enter the model"""
     horizon: int = 120
     """open loop: compare predicted and recorded actions over the first this many steps"""
     low_min_length: int = 150
