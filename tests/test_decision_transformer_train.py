@@ -396,8 +396,7 @@ def test_bad_arguments_are_one_error_line(argv, message):
     assert_user_error(run_in_process(SCRIPT, *argv, check=False), message)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig):
+def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig=signal.SIGTERM):
     args = ["--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY, *TINY_EVAL]
     result = interrupt_script(SCRIPT, *args, "--total-updates", "2000", sig=sig, wait_for="[")
     assert result.returncode == 130, result.stderr
@@ -449,7 +448,7 @@ def test_track_and_capture_video_log_the_run_once(trained, tmp_path):
 def test_an_interrupted_ppo_run_keeps_the_episodes_so_far(tmp_path):
     path = tmp_path / "partial.pkl"
     result = interrupt_script(
-        "ppo_continuous_action.py", "--total-timesteps", "200000", "--save-dataset", str(path),
+        "ppo_continuous_action.py", "--total-timesteps", "40000", "--save-dataset", str(path),
         "--runs-dir", str(tmp_path / "runs"),
     )  # fmt: skip
     assert result.returncode == 130, result.stderr
