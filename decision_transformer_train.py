@@ -160,13 +160,22 @@ def load_trajectories(name: str, repo_id: str) -> list:
     """The pickled list of trajectory dicts in a local file, or in a file of a Hub dataset."""
     path = os.path.expanduser(name)
     if not os.path.exists(path) and not name.startswith(("/", ".", "~")):
-        try:  # a file inside a Hub dataset repository, downloaded once into the Hub's cache
-            path = huggingface_hub.hf_hub_download(repo_id, name, repo_type="dataset")
-        except Exception as error:
-            raise SystemExit(
-                f"error: --dataset {name} is no local file, and the Hub dataset {repo_id} "
-                f"could not give it ({type(error).__name__}); pass a local pickle"
-            ) from None
+        # a file inside a Hub dataset repository: from the Hub's cache, else downloaded into it
+        huggingface_hub.utils.logging.set_verbosity_error()  # its retries' warnings: one line
+        try:
+            path = huggingface_hub.hf_hub_download(
+                repo_id, name, repo_type="dataset", local_files_only=True
+            )
+        except Exception:
+            try:  # one quick request first: a download retries an unreachable Hub for ~20 s
+                url = huggingface_hub.hf_hub_url(repo_id, name, repo_type="dataset")
+                huggingface_hub.get_hf_file_metadata(url, timeout=10)
+                path = huggingface_hub.hf_hub_download(repo_id, name, repo_type="dataset")
+            except Exception as error:
+                raise SystemExit(
+                    f"error: --dataset {name} is no local file, and the Hub dataset {repo_id} "
+                    f"could not give it ({type(error).__name__}); pass a local pickle"
+                ) from None
     try:
         with open(path, "rb") as f:
             return pickle.load(f)

@@ -459,3 +459,21 @@ def test_an_interrupted_ppo_run_keeps_the_episodes_so_far(tmp_path):
     steps = int(result.stderr.split("global_step=")[1].split(":")[0])
     assert sum(len(t["rewards"]) for t in trajectories) >= steps  # the batch in hand too
     assert not os.path.exists(f"{path}.partial")
+
+
+def test_a_hub_dataset_comes_from_the_cache_without_the_network(trained, tmp_path, monkeypatch):
+    """The default --dataset is a file of a Hub dataset: laid out in a cache as a download
+    leaves it, it is read from there, and no request is made (the Hub is out of reach)."""
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    folder = tmp_path / "cache" / "datasets--edbeeching--decision_transformer_gym_replay"
+    (folder / "refs").mkdir(parents=True)
+    (folder / "refs" / "main").write_text(commit)
+    target = folder / "snapshots" / commit / Args.dataset
+    target.parent.mkdir(parents=True)
+    target.write_bytes(Path(trained["dataset"]).read_bytes())
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("huggingface_hub.get_hf_file_metadata", None)  # any request would fail
+    result = run_in_process(SCRIPT, "--runs-dir", str(tmp_path / "runs"), *TINY, *TINY_EVAL,
+                            "--total-updates", "10", "--eval-episodes", "1")  # fmt: skip
+    assert result.summary["updates"] == 10
+    assert f"dataset {Args.dataset}: 4 trajectories, 133 steps" in result.stdout
