@@ -202,18 +202,23 @@ def check_trajectories(trajectories) -> tuple[int, int]:
             )
         except (TypeError, ValueError):
             raise SystemExit(f"error: trajectory {i} holds values that are not numbers") from None
-        length = len(rewards)
-        state_dim, act_dim = state_dim or obs.shape[-1], act_dim or actions.shape[-1]
+        length = rewards.size
+        if state_dim is None and obs.ndim == actions.ndim == 2:  # trajectory 0 sets the sizes
+            state_dim, act_dim = obs.shape[1], actions.shape[1]
         if not (
             length >= 1
             and rewards.shape == (length,)
             and obs.shape == (length, state_dim)
             and actions.shape == (length, act_dim)
         ):
+            expected = (
+                f"({length}, {state_dim}), ({length}, {act_dim}) and ({length},), as trajectory 0"
+                if state_dim
+                else "(T, state size), (T, action size) and (T,)"
+            )
             raise SystemExit(
                 f"error: trajectory {i} has observations {obs.shape}, actions {actions.shape} "
-                f"and rewards {rewards.shape}; expected ({length}, {state_dim}), "
-                f"({length}, {act_dim}) and ({length},), as trajectory 0"
+                f"and rewards {rewards.shape}; expected {expected}"
             )
         for key, values in (("observations", obs), ("actions", actions), ("rewards", rewards)):
             if not np.isfinite(values).all():
@@ -338,8 +343,8 @@ def closed_loop(model, eval_envs, target_return: float, data: dict, args: Args) 
     """The return of one episode per sub-env, conditioned on `target_return`: each step the
     model sees the last K steps, and each reward received is taken off the return-to-go."""
     n, steps, device = eval_envs.num_envs, args.max_episode_steps, model.device
-    states = np.zeros((n, steps + 1, model.config.state_dim), dtype=np.float32)
-    actions = np.zeros((n, steps + 1, model.config.act_dim), dtype=np.float32)
+    states = np.zeros((n, steps, model.config.state_dim), dtype=np.float32)
+    actions = np.zeros((n, steps, model.config.act_dim), dtype=np.float32)
     rtg = np.full((n, steps + 1), target_return / args.return_scale, dtype=np.float32)
     returns, running = np.zeros(n), np.ones(n, dtype=bool)
     obs, _ = eval_envs.reset(seed=[args.seed + 10_000 + i for i in range(n)])

@@ -106,9 +106,10 @@ def interrupt_script(
         text=True,
         env=env,
     )
-    first_line = process.stdout.readline()
-    while not first_line.splitlines()[-1].startswith(wait_for):
-        first_line += process.stdout.readline()
+    first_line = line = process.stdout.readline()
+    while line and not line.startswith(wait_for):  # "" is the end: the script stopped itself
+        line = process.stdout.readline()
+        first_line += line
     process.send_signal(sig)
     stdout, stderr = process.communicate(timeout=120)
     return subprocess.CompletedProcess(

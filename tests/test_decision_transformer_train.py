@@ -341,6 +341,7 @@ def broken(**changes):
         (broken(observations=np.zeros((30, 12))), "expected (30, 11)"),
         (broken(rewards=np.array(["a"] * 30)), "not numbers"),
         ([{**good_trajectory(), "observations": np.zeros((30, 5))}], "Hopper-v5 has observations"),
+        ([{"observations": 5.0, "actions": 1.0, "rewards": 2.0}], "expected (T, state size)"),
     ],
     ids=[
         "empty",
@@ -352,6 +353,7 @@ def broken(**changes):
         "state-size",
         "strings",
         "wrong-env",
+        "scalars",
     ],  # fmt: skip
 )
 def test_bad_data_is_one_error_line_and_writes_nothing(tmp_path, trajectories, message):
