@@ -18,6 +18,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass
+from importlib.util import find_spec
 
 import gymnasium as gym
 import numpy as np
@@ -90,55 +91,43 @@ class Args:
 
 def check_args(args: Args) -> None:
     """One line for every flag value that would fail later, or fail silently."""
-    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
-    problems = [
-        f"{flag} must be a finite number"
-        for flag, value in flags.items()
-        if isinstance(value, float) and not math.isfinite(value)
-    ]
-    if not problems:  # nan passes every range check below (each comparison is False)
-        counts_from_zero = ("--seed", "--eval-interval")  # every other int flag counts from 1
-        problems = [
-            f"{flag} must be at least 1"
-            for flag, value in flags.items()
-            if type(value) is int and value < 1 and flag not in counts_from_zero
-        ]
-        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
-        checks = {
-            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
-            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
-                not plain_name or "__" in args.exp_name
-            ),
-            "set --total-episodes or --total-timesteps": not (
-                args.total_episodes or args.total_timesteps
-            ),
-            "--eval-interval must be >= 0": args.eval_interval < 0,
-            "--learning-rate must be > 0": args.learning_rate <= 0,
-            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
-            "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
-            "--value-coef must be >= 0": args.value_coef < 0,
-            "--entropy-coef must be >= 0": args.entropy_coef < 0,
-            f"--load-model: no such file {args.load_model}": (
-                args.load_model is not None and not os.path.isfile(args.load_model)
-            ),
-        }
+    counts_from_zero = ("--seed", "--eval-interval")  # other ints: from 1
+    problems = []
+    for name, value in vars(args).items():
+        flag = f"--{name.replace('_', '-')}"
+        if isinstance(value, float) and not math.isfinite(value):
+            problems.append(f"{flag} must be a finite number")
+        elif type(value) is int and value < 1 and flag not in counts_from_zero:
+            problems.append(f"{flag} must be at least 1")
+    plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+    checks = {
+        "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+        "--track needs wandb: pip install wandb": args.track and not find_spec("wandb"),
+        '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+            not plain_name or "__" in args.exp_name
+        ),
+        "set --total-episodes or --total-timesteps": not (
+            args.total_episodes or args.total_timesteps
+        ),
+        "--eval-interval must be >= 0": args.eval_interval < 0,
+        "--learning-rate must be > 0": args.learning_rate <= 0,
+        "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+        "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
+        "--value-coef must be >= 0": args.value_coef < 0,
+        "--entropy-coef must be >= 0": args.entropy_coef < 0,
+        f"--load-model: no such file {args.load_model}": (
+            args.load_model is not None and not os.path.isfile(args.load_model)
+        ),
+    }
+    if not any(problem.endswith("finite number") for problem in problems):  # nan passes them all
         problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
 
 def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
-    vector_env = envs.make(env_id, num_envs=num_envs)
-    obs_space, action_space = vector_env.single_observation_space, vector_env.single_action_space
-    if not (
-        isinstance(action_space, gym.spaces.Discrete)
-        and isinstance(obs_space, gym.spaces.Discrete | gym.spaces.Box)
-    ):
-        raise SystemExit(
-            f"error: this script needs Discrete actions and Discrete or Box observations; "
-            f"{env_id} has {action_space} actions and {obs_space} observations"
-        )
-    return vector_env
+    discrete_or_box = gym.spaces.Discrete | gym.spaces.Box
+    return envs.make(env_id, num_envs, observations=discrete_or_box, actions=gym.spaces.Discrete)
 
 
 class Agent(nn.Module):
@@ -325,11 +314,6 @@ if __name__ == "__main__":
     # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
     check_args(args)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise SystemExit("error: --track needs wandb: pip install wandb") from None
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     vector_env = make_envs(args.env_id, args.num_envs)
@@ -384,6 +368,8 @@ if __name__ == "__main__":
     if args.track:
         # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
         # the run folder, where its watcher finds the copy again, and so on, level after level.
+        import wandb
+
         wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
@@ -399,14 +385,18 @@ if __name__ == "__main__":
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
     # TensorBoard's add_scalar takes about 50 us, as long as a few steps here, so scalars
-    # wait in a list, written at each progress report and at least every 5 s of training.
-    scalars = deque()  # (tag, value, step)
+    # wait in a list, written at each progress report and at least every 5 s of training;
+    # signals wait for the end of the writes (raised inside TensorBoard's queue, Ctrl-C can
+    # break or hang its writer thread).
+    scalars = []  # (tag, value, step)
 
     def write_scalars():
-        while scalars:  # each removed once written: an interrupt mid-way loses none
-            writer.add_scalar(*scalars[0])
-            scalars.popleft()
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        for scalar in scalars:
+            writer.add_scalar(*scalar)
+        scalars.clear()
         writer.flush()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far

@@ -21,7 +21,9 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
+import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Annotated
@@ -698,6 +700,10 @@ if __name__ == "__main__":
     stage, run_dir, writer = "the loading of the model and data", None, None
 
     def stop(signum, frame):  # Ctrl-C or a kill: say where it stopped; the exit writes the logs
+        # Raised inside TensorBoard's writer, the exit can break or hang its queue: first out.
+        if any("tensorboard" in f.f_code.co_filename for f, _ in traceback.walk_stack(frame)):
+            threading.Timer(0.01, signal.raise_signal, (signum,)).start()
+            return
         # Not writer.flush() here: the signal may come while the writer holds its own lock.
         kept = f"{run_dir} keeps the logs written so far" if run_dir else "nothing was written"
         print(f"interrupted at {stage}: {kept}", file=sys.stderr)

@@ -19,7 +19,9 @@ import re
 import shutil
 import signal
 import sys
+import threading
 import time
+import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -474,9 +476,16 @@ if __name__ == "__main__":
         return results
 
     update, train_seconds = 0, 0.0
-    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+
+    def interrupt(signum, frame):  # Ctrl-C, or a kill: the end of this block keeps the logs
+        # Raised inside TensorBoard's writer, the interrupt can break or hang its queue: first out.
+        if any("tensorboard" in f.f_code.co_filename for f, _ in traceback.walk_stack(frame)):
+            threading.Timer(0.01, signal.raise_signal, (signum,)).start()
+            return
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
     try:
         print(
             f"dataset {args.dataset}: {dataset_summary}; model "

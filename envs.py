@@ -20,8 +20,9 @@ from __future__ import annotations
 import bisect
 import io
 import os
+import sys
 import warnings
-from typing import Any
+from typing import Any, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -285,18 +286,21 @@ class WindyGridVectorEnv(VectorEnv):
         )
 
 
-def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | VectorEnv:
-    """`gymnasium.make` (or `make_vec` with `num_envs`), with a one-line error for a bad id."""
+def make(env_id: str, num_envs=None, observations=spaces.Space, actions=spaces.Space, **kwargs):
+    """`gymnasium.make` (or `make_vec` with `num_envs`), with one error line for a bad id, or for
+    spaces of other types than the caller handles (`observations`, `actions`: a type or a union).
+    A single env with no time limit gets one of 1000 steps: a greedy policy may circle forever."""
     try:
         # A warning on the way to an error (Taxi-v3 "is out of date") would only bury the
         # error line: the warnings are held back, and shown only if the env is made.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            env = (
-                gym.make(env_id, **kwargs)
-                if num_envs is None
-                else gym.make_vec(env_id, num_envs=num_envs, **kwargs)
-            )
+            if num_envs is not None:
+                env = gym.make_vec(env_id, num_envs=num_envs, **kwargs)
+            else:
+                if kwargs.get("max_episode_steps") is None and env_id in gym.registry:
+                    kwargs["max_episode_steps"] = gym.spec(env_id).max_episode_steps or 1000
+                env = gym.make(env_id, **kwargs)
     except gym.error.Error as error:
         raise SystemExit(f"error: cannot make environment {env_id!r}: {error}") from None
     except ModuleNotFoundError as error:  # an optional dependency of that env (jax, box2d, ...)
@@ -306,6 +310,16 @@ def make(env_id: str, num_envs: int | None = None, **kwargs) -> gym.Env | Vector
         ) from None
     for warning in caught:
         warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    obs_space = getattr(env, "single_observation_space", env.observation_space)
+    action_space = getattr(env, "single_action_space", env.action_space)
+    if not (isinstance(obs_space, observations) and isinstance(action_space, actions)):
+        needed = [
+            " or ".join(t.__name__ for t in get_args(u) or [u]) for u in (observations, actions)
+        ]
+        raise SystemExit(
+            f"error: {os.path.basename(sys.argv[0])} needs {needed[0]} observations and "
+            f"{needed[1]} actions; {env_id} has {obs_space} observations and {action_space} actions"
+        )
     return env
 
 

@@ -16,6 +16,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass
+from importlib.util import find_spec
 from typing import Annotated
 
 import gymnasium as gym
@@ -79,56 +80,42 @@ class Args:
 
 def check_args(args: Args) -> None:
     """One line for every flag value that would fail later, or fail silently."""
-    flags = {f"--{name.replace('_', '-')}": value for name, value in vars(args).items()}
-    problems = [
-        f"{flag} must be a finite number"
-        for flag, value in flags.items()
-        if isinstance(value, float) and not math.isfinite(value)
-    ]
-    if not problems:  # nan passes every range check below (each comparison is False)
-        counts_from_zero = ("--seed", "--eval-interval")  # every other int flag counts from 1
-        problems = [
-            f"{flag} must be at least 1"
-            for flag, value in flags.items()
-            if type(value) is int and value < 1 and flag not in counts_from_zero
-        ]
-        plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
-        checks = {
-            "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
-            '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
-                not plain_name or "__" in args.exp_name
-            ),
-            "set --total-episodes or --total-timesteps": not (
-                args.total_episodes or args.total_timesteps
-            ),
-            "--eval-interval must be >= 0": args.eval_interval < 0,
-            "--learning-rate must be in (0, 1]": not 0 < args.learning_rate <= 1,
-            "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
-            "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
-            "--exploration-decay must be >= 0": args.exploration_decay < 0,
-            f"--load-model: no such file {args.load_model}": (
-                args.load_model is not None and not os.path.isfile(args.load_model)
-            ),
-        }
+    counts_from_zero = ("--seed", "--eval-interval")  # other ints: from 1
+    problems = []
+    for name, value in vars(args).items():
+        flag = f"--{name.replace('_', '-')}"
+        if isinstance(value, float) and not math.isfinite(value):
+            problems.append(f"{flag} must be a finite number")
+        elif type(value) is int and value < 1 and flag not in counts_from_zero:
+            problems.append(f"{flag} must be at least 1")
+    plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+    checks = {
+        "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+        "--track needs wandb: pip install wandb": args.track and not find_spec("wandb"),
+        '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+            not plain_name or "__" in args.exp_name
+        ),
+        "set --total-episodes or --total-timesteps": not (
+            args.total_episodes or args.total_timesteps
+        ),
+        "--eval-interval must be >= 0": args.eval_interval < 0,
+        "--learning-rate must be in (0, 1]": not 0 < args.learning_rate <= 1,
+        "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+        "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
+        "--exploration-decay must be >= 0": args.exploration_decay < 0,
+        f"--load-model: no such file {args.load_model}": (
+            args.load_model is not None and not os.path.isfile(args.load_model)
+        ),
+    }
+    if not any(problem.endswith("finite number") for problem in problems):  # nan passes them all
         problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
 
 
-def make_env(env_id: str, max_episode_steps: int | None, render_mode: str | None = None) -> gym.Env:
-    spec = gym.spec(env_id) if env_id in gym.registry else None
-    if max_episode_steps is None and spec is not None and spec.max_episode_steps is None:
-        max_episode_steps = 1000  # a greedy policy may circle forever without a cap
-    env = envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode)
-    if not (
-        isinstance(env.observation_space, gym.spaces.Discrete)
-        and isinstance(env.action_space, gym.spaces.Discrete)
-    ):
-        raise SystemExit(
-            f"error: tabular Q-learning needs Discrete observations and actions; {env_id} has "
-            f"{env.observation_space} observations and {env.action_space} actions"
-        )
-    return env
+def make_env(env_id: str, max_episode_steps: int | None, render_mode=None) -> gym.Env:
+    spaces = {"observations": gym.spaces.Discrete, "actions": gym.spaces.Discrete}
+    return envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode, **spaces)
 
 
 def load_q_table(path: str, num_states: int, num_actions: int) -> np.ndarray:
@@ -141,17 +128,16 @@ def load_q_table(path: str, num_states: int, num_actions: int) -> np.ndarray:
         ) from None
     if not isinstance(table, np.ndarray):  # np.load opens any zip (an .npz, a torch .pt) too
         table.close()
-        raise SystemExit(f"error: cannot load {path}: an archive, not a .npy Q table")
-    if not np.issubdtype(table.dtype, np.floating) and not np.issubdtype(table.dtype, np.integer):
-        raise SystemExit(f"error: cannot load {path}: it holds {table.dtype} values, not numbers")
-    if table.shape != (num_states, num_actions):
-        raise SystemExit(
-            f"error: cannot load {path}: it holds a {table.shape} table; this env needs "
-            f"({num_states}, {num_actions})"
-        )
-    if not np.isfinite(table).all():
-        raise SystemExit(f"error: cannot load {path}: it holds NaN or infinite values")
-    return table.astype(float)
+        problem = "an archive, not a .npy Q table"
+    elif not (np.issubdtype(table.dtype, np.floating) or np.issubdtype(table.dtype, np.integer)):
+        problem = f"it holds {table.dtype} values, not numbers"
+    elif table.shape != (num_states, num_actions):
+        problem = f"it holds a {table.shape} table; this env needs ({num_states}, {num_actions})"
+    elif not np.isfinite(table).all():
+        problem = "it holds NaN or infinite values"
+    else:
+        return table.astype(float)
+    raise SystemExit(f"error: cannot load {path}: {problem}")
 
 
 def budget_spent(episodes: int, steps: int, args: Args) -> float:
@@ -225,11 +211,6 @@ if __name__ == "__main__":
     # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
     check_args(args)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise SystemExit("error: --track needs wandb: pip install wandb") from None
     env = make_env(args.env_id, args.max_episode_steps)
     eval_env = make_env(args.env_id, args.max_episode_steps)
     if args.capture_video:
@@ -266,6 +247,8 @@ if __name__ == "__main__":
     if args.track:
         # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
         # the run folder, where its watcher finds the copy again, and so on, level after level.
+        import wandb
+
         wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
@@ -281,14 +264,18 @@ if __name__ == "__main__":
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
     # TensorBoard's add_scalar takes about 50 us, as long as dozens of steps here, so scalars
-    # wait in a list, written at each progress report and at least every 5 s of training.
-    scalars = deque()  # (tag, value, step)
+    # wait in a list, written at each progress report and at least every 5 s of training;
+    # signals wait for the end of the writes (raised inside TensorBoard's queue, Ctrl-C can
+    # break or hang its writer thread).
+    scalars = []  # (tag, value, step)
 
     def write_scalars():
-        while scalars:  # each removed once written: an interrupt mid-way loses none
-            writer.add_scalar(*scalars[0])
-            scalars.popleft()
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        for scalar in scalars:
+            writer.add_scalar(*scalar)
+        scalars.clear()
         writer.flush()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far

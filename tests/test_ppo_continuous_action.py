@@ -123,7 +123,10 @@ def test_pendulum_runs_and_the_same_seed_gives_the_same_numbers(tmp_path):
 
 def test_bad_input_is_one_clear_line(tmp_path):
     cases = [
-        (["--env-id", "CartPole-v1"], ["bounded Box actions", "CartPole-v1", "Discrete"]),
+        (
+            ["--env-id", "CartPole-v1"],
+            ["needs Box observations and Box actions", "CartPole-v1", "Discrete"],
+        ),
         (["--num-steps", "0"], ["--num-steps must be at least 1"]),
         (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
         (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),

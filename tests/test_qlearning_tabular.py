@@ -170,7 +170,10 @@ def bad_tables(folder):
 def test_bad_input_is_one_clear_line(tmp_path):
     tables = bad_tables(tmp_path)
     cases = [
-        (["--env-id", "CartPole-v1"], ["Discrete observations and actions", "CartPole-v1"]),
+        (
+            ["--env-id", "CartPole-v1"],
+            ["needs Discrete observations and Discrete actions", "CartPole-v1"],
+        ),
         (["--env-id", "NoSuchEnv-v0"], ["cannot make environment", "NoSuchEnv-v0"]),
         (["--total-episodes", "0"], ["--total-episodes"]),
         (["--learning-rate", "1.5", "--gamma", "2"], ["--learning-rate", "--gamma"]),
