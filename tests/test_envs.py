@@ -288,6 +288,39 @@ def test_make_shows_no_warning_on_the_way_to_an_error(recwarn):
         envs.make("CartPole-v0")
 
 
+def test_make_caps_only_a_single_env_without_a_time_limit():
+    assert envs.make("CliffWalking-v1").spec.max_episode_steps == 1000  # it has none of its own
+    assert envs.make("WindyGrid-v0").spec.max_episode_steps == 200  # its own limit stays
+    assert envs.make("CliffWalking-v1", max_episode_steps=50).spec.max_episode_steps == 50
+    cliff = envs.make("CliffWalking-v1")
+    cliff.reset(seed=0)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated) and steps < 2000:  # up, into the wall: no end of its own
+        *_, terminated, truncated, _ = cliff.step(0)
+        steps += 1
+    assert (steps, terminated, truncated) == (1000, False, True)
+    assert envs.make("WindyGrid-v0", num_envs=2).max_episode_steps == 200  # vector envs as made
+
+
+def test_make_refuses_spaces_the_script_cannot_handle_in_one_line(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["some_script.py"])
+    discrete, box = gym.spaces.Discrete, gym.spaces.Box
+    assert isinstance(envs.make("WindyGrid-v0", observations=discrete, actions=discrete), gym.Env)
+    vector_env = envs.make("CartPole-v1", 2, observations=discrete | box, actions=discrete)
+    assert vector_env.num_envs == 2  # a vector env is judged by its single spaces
+    cases = [
+        ("CartPole-v1", None, discrete, discrete, "Discrete observations and Discrete actions"),
+        ("WindyGrid-v0", 3, box, box, "Box observations and Box actions"),
+        ("Pendulum-v1", None, discrete | box, discrete, "Discrete or Box observations and"),
+    ]
+    for env_id, num_envs, observations, actions, needed in cases:
+        with pytest.raises(SystemExit) as refused:
+            envs.make(env_id, num_envs, observations=observations, actions=actions)
+        message = str(refused.value.code)
+        assert message.startswith(f"error: some_script.py needs {needed}") and "\n" not in message
+        assert f"; {env_id} has " in message and message.endswith(" actions")
+
+
 def test_exact_ruler_on_windygrid_and_frozenlake():
     ruler = envs.exact_ruler(gym.make("WindyGrid-v0"))
     assert ruler.horizon == 200 and ruler.optimum == pytest.approx(80.2079, abs=1e-4)
