@@ -11,6 +11,7 @@ interval. `--capture-video` records the first closed-loop episodes; `--track` lo
 """
 
 import atexit
+import contextlib
 import io
 import math
 import os
@@ -21,9 +22,7 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
-import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Annotated
@@ -689,6 +688,17 @@ def plot_returns(dataset_returns, marks, path):
     return fig
 
 
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
+    exit can break its writer thread or hang."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def fmt(x):
     """A printed value: integers as they are, floats with 4 decimals."""
     return str(x) if isinstance(x, int | np.integer) else f"{float(x):.4f}"
@@ -700,10 +710,6 @@ if __name__ == "__main__":
     stage, run_dir, writer = "the loading of the model and data", None, None
 
     def stop(signum, frame):  # Ctrl-C or a kill: say where it stopped; the exit writes the logs
-        # Raised inside TensorBoard's writer, the exit can break or hang its queue: first out.
-        if any("tensorboard" in f.f_code.co_filename for f, _ in traceback.walk_stack(frame)):
-            threading.Timer(0.01, signal.raise_signal, (signum,)).start()
-            return
         # Not writer.flush() here: the signal may come while the writer holds its own lock.
         kept = f"{run_dir} keeps the logs written so far" if run_dir else "nothing was written"
         print(f"interrupted at {stage}: {kept}", file=sys.stderr)
@@ -798,6 +804,8 @@ if __name__ == "__main__":
             raise SystemExit(f"error: --track: W&B did not start: {describe(e)}") from None
     writer = SummaryWriter(run_dir)
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
+    for method in ("add_scalar", "add_text", "add_figure", "flush"):  # see signals_held
+        setattr(writer, method, signals_held()(getattr(writer, method)))
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),

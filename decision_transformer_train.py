@@ -11,6 +11,7 @@ clipping. The saved model folder carries the normalisation, the return scale and
 `decision_transformer_eval.py --model RUN/model --dataset FILE` scores it as it was trained.
 """
 
+import contextlib
 import math
 import os
 import pickle
@@ -19,9 +20,7 @@ import re
 import shutil
 import signal
 import sys
-import threading
 import time
-import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -294,6 +293,17 @@ def make_model(state_dim: int, act_dim: int, args: Args) -> DecisionTransformerM
     return DecisionTransformerModel(config)
 
 
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
+    exit can break its writer thread or hang."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def action_mse(model: DecisionTransformerModel, batch: dict) -> torch.Tensor:
     """The mean squared error of the predicted actions at the real (unpadded) steps."""
     predicted = model(
@@ -455,6 +465,8 @@ if __name__ == "__main__":
             shutil.rmtree(run_dir, ignore_errors=True)
             raise SystemExit(f"error: --track: W&B did not start: {error}") from None
     writer = SummaryWriter(run_dir)
+    for method in ("add_scalar", "add_text", "add_figure", "flush"):  # see signals_held
+        setattr(writer, method, signals_held()(getattr(writer, method)))
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -477,15 +489,9 @@ if __name__ == "__main__":
 
     update, train_seconds = 0, 0.0
 
-    def interrupt(signum, frame):  # Ctrl-C, or a kill: the end of this block keeps the logs
-        # Raised inside TensorBoard's writer, the interrupt can break or hang its queue: first out.
-        if any("tensorboard" in f.f_code.co_filename for f, _ in traceback.walk_stack(frame)):
-            threading.Timer(0.01, signal.raise_signal, (signum,)).start()
-            return
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         print(
             f"dataset {args.dataset}: {dataset_summary}; model "
