@@ -348,10 +348,10 @@ if __name__ == "__main__":
         except OSError as error:  # e.g. --runs-dir names a file
             raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
     if args.track:
-        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
-        # the run folder, where its watcher finds the copy again, and so on, level after level.
         import wandb
 
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
         wandb.tensorboard.patch(root_logdir=run_dir, save=False)
         wandb.init(
             project=args.wandb_project_name,
