@@ -804,7 +804,7 @@ if __name__ == "__main__":
             raise SystemExit(f"error: --track: W&B did not start: {describe(e)}") from None
     writer = SummaryWriter(run_dir)
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
-    for method in ("add_scalar", "add_text", "add_figure", "flush"):  # see signals_held
+    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):  # signals_held
         setattr(writer, method, signals_held()(getattr(writer, method)))
     writer.add_text(
         "hyperparameters",

@@ -465,7 +465,7 @@ if __name__ == "__main__":
             shutil.rmtree(run_dir, ignore_errors=True)
             raise SystemExit(f"error: --track: W&B did not start: {error}") from None
     writer = SummaryWriter(run_dir)
-    for method in ("add_scalar", "add_text", "add_figure", "flush"):  # see signals_held
+    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):  # signals_held
         setattr(writer, method, signals_held()(getattr(writer, method)))
     writer.add_text(
         "hyperparameters",
@@ -488,7 +488,6 @@ if __name__ == "__main__":
         return results
 
     update, train_seconds = 0, 0.0
-
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
