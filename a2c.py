@@ -119,7 +119,7 @@ def check_args(args: Args) -> None:
             args.load_model is not None and not os.path.isfile(args.load_model)
         ),
     }
-    if not any(problem.endswith("finite number") for problem in problems):  # nan passes them all
+    if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
         problems += [message for message, bad in checks.items() if bad]
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
