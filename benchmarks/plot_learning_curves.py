@@ -1,0 +1,113 @@
+"""Learning curves of several implementations in one picture: IQM across seeds, 95% band.
+
+eval_stats.py draws one --tag for every run it reads; this draws each input folder with a tag
+of its own, so that this project's runs (`charts/episodic_return`, the return of each training
+episode) and Stable-Baselines3's (`rollout/ep_rew_mean`, the mean of its last 100) share one
+axis. An input is a folder of runs in any layout eval_stats.py finds (this project's and
+CleanRL's `{env_id}__{exp_name}__{seed}__{time}`, SB3's `{tensorboard_log}/{tb_log_name}_{n}`),
+optionally with `=TAG`. Every algorithm found is one curve: the IQM across its seeds on a
+common grid of steps that every seed covers, with a 95% bootstrap band (eval_stats.py's
+`learning_curves`); one seed, or seeds that share no steps, are drawn one by one.
+
+    python benchmarks/plot_learning_curves.py runs/hopper sb3_logs/Hopper-v5=rollout/ep_rew_mean \\
+        --env-id Hopper-v5 --out docs/hopper_learning_curves.png
+"""
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import eval_stats  # noqa: E402
+
+
+@dataclass
+class Args:
+    inputs: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="FOLDER[=TAG]")]
+    """folders of runs, each optionally with the scalar to draw for its runs"""
+    env_id: str = "Hopper-v5"
+    """draw only the runs of this env"""
+    tag: str = "charts/episodic_return"
+    """the scalar drawn for inputs given without =TAG"""
+    algorithms: tuple[str, ...] = ()
+    """draw only these algorithms (exp names, SB3's tb_log_names; default: every one found)"""
+    title: str | None = None
+    """the picture's title (default: the env id and the budget)"""
+    out: str = "learning_curves.png"
+    """the PNG written"""
+    seed: int = 1
+    """seed of the bootstrap bands"""
+
+
+def curves_of(inputs, env_id, default_tag, algorithms):
+    """(label, tag) -> [(steps, values) per seed], and lines saying what was left out."""
+    groups, notes = {}, []
+    for given in inputs:
+        folder, _, tag = given.partition("=")
+        tag = tag or default_tag
+        if not Path(folder).is_dir():
+            raise SystemExit(f"error: {folder} is not a folder")
+        for run in eval_stats.find_runs([folder], Path(folder) / "_stats"):
+            if run.reevaluation or run.env_id != eval_stats.task_id(env_id):
+                continue
+            if algorithms and run.algorithm not in algorithms:
+                continue
+            try:
+                scalars = eval_stats.read_run_scalars(run.path, notes)
+            except (LookupError, eval_stats.CorruptEventFile, OSError) as error:
+                notes.append(f"{run.path}: left out ({error})")
+                continue
+            if tag not in scalars:
+                notes.append(f"{run.path}: left out (no {tag} scalars)")
+                continue
+            groups.setdefault((run.algorithm, tag), []).append(scalars[tag])
+    if not groups:
+        raise SystemExit(f"error: no {env_id} runs with the tags asked for in {', '.join(inputs)}")
+    return groups, notes
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args, description=__doc__)
+    groups, notes = curves_of(args.inputs, args.env_id, args.tag, args.algorithms)
+    labels = {
+        key: key[0] if [k[0] for k in groups].count(key[0]) == 1 else " ".join(key)
+        for key in groups
+    }
+    colors = eval_stats.algorithm_colors(labels.values())
+    figure, (ax,) = eval_stats.new_figure(1, 7.5, 4.6)
+    longest = 0
+    for key, curves in groups.items():
+        label, tag = labels[key], key[1]
+        rng = eval_stats.rng_for(args.seed, "curve", args.env_id, label)
+        (lines,) = eval_stats.learning_curves(curves, rng, tag == eval_stats.TRAIN_TAG, False)
+        if len(curves) == 1:
+            shown = "1 seed"
+        elif len(lines) > 1:
+            shown = f"{len(curves)} seeds one by one: no step all reach"
+        else:
+            shown = f"IQM of {len(curves)} seeds"
+        for i, line in enumerate(lines):
+            eval_stats.draw_band(
+                ax, *line, colors[label], f"{label}, {tag} ({shown})" if i == 0 else "_nolegend_"
+            )
+        longest = max(longest, *(steps[-1] for steps, _ in curves))
+        final = lines[0][1][-1] if len(lines) == 1 else None
+        print(
+            f"{label}: {tag}, {len(curves)} runs, steps up to {longest:,}"
+            + ("" if final is None else f", last point {final:.1f}")
+        )
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    figure.suptitle(
+        args.title or f"{args.env_id}, {longest:,} steps: learning curves (bands: 95% CI)"
+    )
+    eval_stats.save(figure, Path(args.out))
+    for note in notes:
+        print(f"note: {note}")
+    print(f"wrote {args.out}")
