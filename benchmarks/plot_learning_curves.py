@@ -94,10 +94,11 @@ if __name__ == "__main__":
             eval_stats.draw_band(
                 ax, *line, colors[label], f"{label}, {tag} ({shown})" if i == 0 else "_nolegend_"
             )
-        longest = max(longest, *(steps[-1] for steps, _ in curves))
+        last_step = max(int(steps[-1]) for steps, _ in curves)
+        longest = max(longest, last_step)
         final = lines[0][1][-1] if len(lines) == 1 else None
         print(
-            f"{label}: {tag}, {len(curves)} runs, steps up to {longest:,}"
+            f"{label}: {tag}, {len(curves)} runs, steps up to {last_step:,}"
             + ("" if final is None else f", last point {final:.1f}")
         )
     ax.set_xlabel("environment steps")

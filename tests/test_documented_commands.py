@@ -1,4 +1,4 @@
-"""What README.md and docs/*.md tell a reader to run, the code accepts.
+"""What README.md, CONTRIBUTING.md and docs/*.md tell a reader to run, the code accepts.
 
 Every `python <script>.py ...` command written there, in a fenced block or in inline code, goes
 through that script's own flag parser (tyro's, without running the script), and its env id must
@@ -26,7 +26,7 @@ from scripttools import ROOT
 import benchmark
 import envs  # noqa: F401  (registers WindyGrid-v0)
 
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").glob("*.md"))]
 OPERATORS = {"&&", "||", "|", ";", "&"}
 # `<the five run folders>`, `<time>`: stand-ins for what the reader fills in (not `[<>]`).
 ANGLE_PLACEHOLDER = re.compile(r"<[^<>\s][^<>]*>")
@@ -95,7 +95,8 @@ def documented(kind: str) -> list[tuple[str, list[str]]]:
                     if tokens[1].endswith(".py"):
                         found.append((where, tokens[1:]))
                     continue
-                fragment = head.endswith(".py") and "/" not in head
+                flagged = any(token.startswith("--") for token in tokens)
+                fragment = head.endswith(".py") and "/" not in head and flagged
                 if (kind, True) in (("fragment", fragment), ("diff", head == "diff")):
                     found.append((where, tokens))
     return found

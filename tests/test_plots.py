@@ -1,0 +1,123 @@
+"""benchmarks/plot_learning_curves.py and benchmarks/plot_dt_conditioning.py on tiny run folders."""
+
+import re
+
+import pytest
+from scripttools import run_in_process
+from torch.utils.tensorboard import SummaryWriter
+
+CURVES = "benchmarks/plot_learning_curves.py"
+CONDITIONING = "benchmarks/plot_dt_conditioning.py"
+
+
+def write_run(folder, scalars):
+    """A run folder holding tag -> [(step, value)] scalars."""
+    writer = SummaryWriter(str(folder))
+    for tag, points in scalars.items():
+        for step, value in points:
+            writer.add_scalar(tag, value, step)
+    writer.close()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for seed in range(3):  # this project's layout; a return of step / 10 + seed
+        points = [(step, step / 10 + seed) for step in range(0, 1001, 20)]
+        write_run(
+            root / f"ours/Hopper-v5__ppo_continuous_action__{seed}__100",
+            {"charts/episodic_return": points},
+        )
+    write_run(
+        root / "ours/CartPole-v1__ppo_continuous_action__0__100",
+        {"charts/episodic_return": [(0, 1.0), (10, 2.0)]},
+    )
+    write_run(root / "ours/Hopper-v5__ppo_continuous_action__9__100", {"losses/x": [(0, 1.0)]})
+    for n in (1, 2):  # Stable-Baselines3's tensorboard_log layout
+        write_run(
+            root / f"sb3/Hopper-v5/PPO_{n}",
+            {"rollout/ep_rew_mean": [(step, 50.0) for step in range(0, 801, 100)]},
+        )
+    for seed, scale in ((1, 0.9), (2, 1.1)):  # conditioning sweeps: step = the target
+        write_run(
+            root / f"dt/Hopper-v5__decision_transformer_eval__{seed}__100",
+            {"sweep/return_mean": [(t, scale * t) for t in (450, 900, 1800)]},
+        )
+    return root
+
+
+def test_learning_curves_draw_each_input_with_its_own_tag(runs, tmp_path):
+    out = tmp_path / "curves.png"
+    result = run_in_process(
+        CURVES,
+        str(runs / "ours"),
+        f"{runs / 'sb3/Hopper-v5'}=rollout/ep_rew_mean",
+        "--env-id",
+        "Hopper-v5",
+        "--out",
+        str(out),
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert out.stat().st_size > 10_000
+    ours = re.search(
+        r"ppo_continuous_action: charts/episodic_return, 3 runs, steps up to 1,000, "
+        r"last point ([\d.]+)",
+        result.stdout,
+    )
+    assert ours and float(ours.group(1)) == 101.0  # 100, 101 and 102 at step 1000: their IQM
+    assert "PPO: rollout/ep_rew_mean, 2 runs, steps up to 800, last point 50.0" in result.stdout
+    assert "CartPole" not in result.stdout  # another env's run is not drawn
+    assert re.search(r"__9__100: left out \(no charts/episodic_return scalars\)", result.stdout)
+
+
+def test_learning_curves_without_matching_runs_is_one_error_line(runs, tmp_path):
+    result = run_in_process(
+        CURVES,
+        str(runs / "ours"),
+        "--env-id",
+        "Walker2d-v5",
+        "--out",
+        str(tmp_path / "x.png"),
+        check=False,
+    )
+    assert result.returncode == 1
+    assert result.stderr.startswith("error: no Walker2d-v5 runs") and result.stderr.count("\n") == 1
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_conditioning_from_run_folders_and_recorded_points(runs, tmp_path):
+    out = tmp_path / "dt.png"
+    result = run_in_process(
+        CONDITIONING,
+        str(runs / "dt"),
+        "--points",
+        "3600=2399.1",
+        "450=411.8",
+        "--label",
+        "recorded",
+        "--reference",
+        "median episode=1045.2",
+        "--out",
+        str(out),
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert out.stat().st_size > 10_000
+    assert "__1__100: 450 -> 405.0, 900 -> 810.0, 1800 -> 1620.0" in result.stdout
+    assert "__2__100: 450 -> 495.0, 900 -> 990.0, 1800 -> 1980.0" in result.stdout
+    assert "recorded: 450 -> 411.8, 3600 -> 2399.1" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--points", "3600:2399"], "error: --points '3600:2399': expected NAME=NUMBER"),
+        (["--points", "1=2", "--reference", "=5"], "error: --reference '=5': expected NAME=NUMBER"),
+        ([], "error: nothing to draw"),
+    ],
+)
+def test_conditioning_mistakes_are_one_error_line(argv, message, tmp_path):
+    result = run_in_process(CONDITIONING, *argv, "--out", str(tmp_path / "x.png"), check=False)
+    assert result.returncode == 1
+    assert result.stderr.startswith(message) and result.stderr.count("\n") == 1
