@@ -12,11 +12,13 @@ Inputs: folders, searched recursively (symlinks followed), and CSV score tables:
                          folder's name (or --env-id), algorithm = tb_log_name, seed = n
   any other layout       --pattern, a regex with groups env_id, algorithm and seed over the
                          path below the folder given (--env-id / --algorithm can stand in)
-  a score table          a .csv with columns env_id, algorithm, seed, score
+  a score table          a .csv with columns env_id, algorithm, seed, score (as spreadsheets
+                         save it too: UTF-8 or UTF-16, a byte-order mark, `;` or tabs and
+                         a decimal comma, Excel's sep= line)
 
 Scores: --tag names the scalar (default eval/episodic_return; a run without it, killed or
-partial, falls back to charts/episodic_return and is named in the report); --score turns a
-run's values of it into one number:
+partial, is left out as unfinished, or with --include-unfinished-runs scored from
+charts/episodic_return and marked in the tables); --score turns a run's values into a number:
   last-eval  mean of the values logged at the tag's last step: the final evaluation
   mean       mean of all values
   last-n     mean of the last --last-n values (giving --last-n alone means --score last-n)
@@ -92,6 +94,9 @@ class Args:
     """values averaged by --score last-n; given, it means --score last-n (other --score: error)"""
     include_eval_runs: bool = False
     """also score re-evaluation runs (`...-eval` folders, written by --load-model)"""
+    include_unfinished_runs: bool = False
+    """also score runs without eval/episodic_return (killed, partial) from their training
+    returns, marked unfinished in the tables (without --tag only)"""
     reps: int = 50_000
     """bootstrap resamples per confidence interval"""
     seed: int = 1
@@ -367,8 +372,9 @@ def masked_crc32c(data: bytes) -> int:
 def read_event_records(path: Path) -> tuple[list[bytes], bool]:
     """Payloads of the complete records of an event file, and whether the last was cut short.
 
-    A run killed mid-write leaves a partial last record: it is dropped and reported, not an
-    error. A checksum that fails anywhere else raises CorruptEventFile.
+    A run killed mid-write leaves a partial last record, a machine that crashed perhaps zeros
+    after the last complete one: either is dropped and reported, not an error. A checksum that
+    fails anywhere else raises CorruptEventFile.
     """
     buffer = path.read_bytes()
     payloads, position = [], 0
@@ -376,6 +382,8 @@ def read_event_records(path: Path) -> tuple[list[bytes], bool]:
         length, length_crc = RECORD_HEADER.unpack_from(buffer, position)
         # A garbage length is the usual sign of a file that is not an event file at all.
         if masked_crc32c(buffer[position : position + 8]) != length_crc:
+            if not buffer[position:].strip(b"\0"):
+                break  # zeros where a crash left allocated blocks unwritten: cut short too
             raise CorruptEventFile(
                 f"{path.name}: the record length at byte {position} fails its checksum"
             )
@@ -459,6 +467,8 @@ class ScoredRun:
     curve: tuple[np.ndarray, np.ndarray] | None = None
     """(steps, values) of the learning curve"""
     curve_tag: str = TRAIN_TAG
+    unfinished: bool = False
+    """scored from training returns: it has no final evaluation (killed, partial)"""
 
 
 def run_score(
@@ -496,8 +506,14 @@ def collect_runs(
     score: str = "auto",
     last_n: int = LAST_N,
     include_eval_runs: bool = False,
+    include_unfinished_runs: bool = False,
 ) -> tuple[list[ScoredRun], list[dict], list[str]]:
-    """Score every run; runs without a score are listed as skipped with the reason."""
+    """Score every run; runs without a score are listed as skipped with the reason.
+
+    Without --tag, a run without eval/episodic_return never reached its final evaluation
+    (killed, or still going): its training returns come from an earlier, weaker policy, so it
+    is skipped as unfinished (`"unfinished": True`) unless include_unfinished_runs scores it
+    from them, marked."""
     runs, skipped, notes, tags_seen = [], [], [], set()
     for folder in folders:
         if folder.reevaluation and not include_eval_runs:
@@ -519,6 +535,11 @@ def collect_runs(
         except LookupError as error:
             skipped.append({"run_dir": str(folder.path), "reason": str(error.args[0])})
             continue
+        unfinished = not tag and source == TRAIN_TAG
+        if unfinished and not include_unfinished_runs:
+            reason = f"unfinished: no {EVAL_TAG} (killed or partial?)"
+            skipped.append({"run_dir": str(folder.path), "reason": reason, "unfinished": True})
+            continue
         success = scalars.get(SUCCESS_TAG)
         # The evaluation block is indexed by episode, not env step: curves come from training.
         curve_tag = TRAIN_TAG if source == EVAL_TAG else source
@@ -533,52 +554,107 @@ def collect_runs(
                 success_rate=None if success is None else float(success[1][-1]),
                 curve=scalars.get(curve_tag),
                 curve_tag=curve_tag,
+                unfinished=unfinished,
             )
         )
     if tag and tags_seen and tag not in tags_seen:
         shown = ", ".join(sorted(tags_seen)[:12]) + (", ..." if len(tags_seen) > 12 else "")
         raise SystemExit(f"error: no run logs --tag {tag}; the runs log: {shown}")
-    fallback = [run.origin for run in runs if not tag and run.tag == TRAIN_TAG]
-    if fallback:
+    included = [run.origin for run in runs if run.unfinished]
+    if included:
         notes.append(
-            f"{len(fallback)} runs have no {EVAL_TAG} (killed or partial?) and are scored from "
-            f"their training returns, {TRAIN_TAG}: " + ", ".join(fallback)
+            f"{len(included)} unfinished runs (no {EVAL_TAG}: killed or partial?) are scored "
+            f"from their training returns, {TRAIN_TAG}, an earlier policy than a final "
+            "evaluation: " + ", ".join(included)
         )
     return runs, skipped, notes
 
 
-def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> list[ScoredRun]:
-    """Runs from a CSV with columns env_id, algorithm, seed, score (constants may stand in)."""
+def table_text(path: Path) -> str:
+    """A score table's text as spreadsheets save it: UTF-8 with or without a byte-order mark,
+    or UTF-16 with one (Excel's "Unicode Text"); one error line for any other encoding."""
     try:
-        with open(path, newline="", encoding="utf-8") as file:
-            rows = list(csv.DictReader(file))
-            columns = rows[0].keys() if rows else []
-    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        data = path.read_bytes()
+    except OSError as error:
+        raise SystemExit(f"error: {path}: cannot read it ({error.strerror or error})") from None
+    encoding = "utf-16" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as error:
+        line = data.count(b"\n", 0, error.start) + 1
+        raise SystemExit(
+            f"error: {path}: not {encoding.removesuffix('-sig').upper()} text (byte "
+            f"{data[error.start]:#04x} on line {line}): save it as CSV UTF-8"
+        ) from None
+
+
+def table_dialect(lines: list[str]) -> tuple[str, int]:
+    """The delimiter of a score table and how many lines precede its header: Excel's `sep=;`
+    line names it; otherwise it is the one of `,` `;` tab that splits the header into the most
+    of CSV_COLUMNS (European Excel writes `;`, Unicode Text tabs), then into the most cells."""
+    first = lines[0].strip() if lines else ""
+    if re.fullmatch(r"sep=.", first):
+        return first[-1], 1
+
+    def fit(delimiter):
+        header = [cell.strip() for cell in next(csv.reader([first], delimiter=delimiter), [])]
+        return len(set(header) & set(CSV_COLUMNS)), len(header)
+
+    return max([",", ";", "\t"], key=fit), 0
+
+
+def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> list[ScoredRun]:
+    """Runs from a CSV with columns env_id, algorithm, seed, score (constants may stand in).
+
+    As spreadsheets save them too: a byte-order mark, CRLF line ends, `;` or tab delimiters
+    (with either, a decimal comma: 1,5), Excel's `sep=` line, quoted or padded headers and
+    empty rows (`;;;`) at the end.
+    """
+    lines = table_text(path).splitlines(keepends=True)
+    delimiter, skip = table_dialect(lines)
+    reader = csv.reader(lines[skip:], delimiter=delimiter)
+    try:
+        header = [cell.strip() for cell in next(reader, [])]
+        rows = [(skip + reader.line_num, row) for row in reader if any(c.strip() for c in row)]
+    except csv.Error as error:
         raise SystemExit(f"error: {path}: cannot read it as a CSV table ({error})") from None
     given = {"env_id": env_id, "algorithm": algorithm}
-    missing = [c for c in CSV_COLUMNS if c not in columns and given.get(c) is None]
+    missing = [c for c in CSV_COLUMNS if c not in header and given.get(c) is None]
     if not rows:
         raise SystemExit(f"error: {path}: no rows (a header {','.join(CSV_COLUMNS)} and scores)")
     if missing:
+        shown = ", ".join(header[:8]) + (", ..." if len(header) > 8 else "")
         raise SystemExit(
-            f"error: {path}: no column {', '.join(missing)} (needs {', '.join(CSV_COLUMNS)})"
+            f"error: {path}: no column {', '.join(missing)} (needs {', '.join(CSV_COLUMNS)}; "
+            f"its header, split at {delimiter!r}: {shown})"
         )
     runs = []
-    for line, row in enumerate(rows, start=2):
-        cells = {c: given.get(c) or (row.get(c) or "").strip() for c in CSV_COLUMNS}
-        cells["env_id"] = task_id(cells["env_id"])
+    for line, row in rows:
+        if any(cell.strip() for cell in row[len(header) :]):  # 1,5 in a table split at ","?
+            raise SystemExit(
+                f"error: {path} line {line}: {len(row)} cells under a header of {len(header)} "
+                f"(split at {delimiter!r}; a decimal comma needs ';' or tabs)"
+            )
+        cells = dict(zip(header, (cell.strip() for cell in row), strict=False))
+        values = {c: given.get(c) or cells.get(c, "") for c in CSV_COLUMNS}
+        values["env_id"] = task_id(values["env_id"])
+        score_text = values["score"]
+        if delimiter != "," and re.fullmatch(r"[-+]?\d*,\d+", score_text):
+            score_text = score_text.replace(",", ".")  # the decimal comma of `;` and tabs
         try:
-            seed, value = int(cells["seed"]), float(cells["score"])
+            seed, value = int(values["seed"]), float(score_text)
         except ValueError:
             value = math.nan
-        if not (cells["env_id"] and cells["algorithm"] and math.isfinite(value)):
+        if not (values["env_id"] and values["algorithm"] and math.isfinite(value)):
             raise SystemExit(
                 f"error: {path} line {line}: needs an env_id, an algorithm, an integer seed "
-                f"and a finite score, got {','.join(cells.values())}"
+                f"and a finite score, got {','.join(values.values())}"
             )
-        tag = (row.get("tag") or "").strip()
+        origin = f"{path} line {line}"
         runs.append(
-            ScoredRun(cells["env_id"], cells["algorithm"], seed, f"{path} line {line}", value, tag)
+            ScoredRun(
+                values["env_id"], values["algorithm"], seed, origin, value, cells.get("tag", "")
+            )
         )
     return runs
 
@@ -895,6 +971,7 @@ def analyse(
                 "env_id": env_id,
                 "algorithm": algorithm,
                 "n_runs": len(x),
+                "n_unfinished": sum(run.unfinished for run in members[env_id, algorithm]),
                 "metrics": metrics,
                 "degenerate_interval": degenerate,
                 "scale": "raw",
@@ -908,6 +985,9 @@ def analyse(
             {
                 "algorithm": algorithm,
                 "n_runs": sum(len(scores[env_id, algorithm]) for env_id in covered),
+                "n_unfinished": sum(
+                    run.unfinished for env_id in covered for run in members[env_id, algorithm]
+                ),
                 "tasks": covered,
                 "metrics": metrics,
                 "degenerate_interval": degenerate,
@@ -1103,11 +1183,17 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
 
+def runs_cell(entry: dict) -> str:
+    """The number of runs, and how many of them are unfinished (--include-unfinished-runs)."""
+    unfinished = entry.get("n_unfinished", 0)
+    return f"{entry['n_runs']} ({unfinished} unfinished)" if unfinished else str(entry["n_runs"])
+
+
 def metric_cells(entry: dict) -> list[str]:
     m = entry["metrics"]
     return [
         entry["algorithm"],
-        str(entry["n_runs"]),
+        runs_cell(entry),
         with_interval(m["iqm"]),
         with_interval(m["mean"]),
         fmt(m["median"]["point"]),
@@ -1147,22 +1233,47 @@ def report(stats: dict, references: dict, reps: int, seed: int) -> str:
         parts.append(markdown_table(["X", "Y", "P(X > Y) [95% CI]", "tasks"], rows))
     if stats["skipped"]:
         parts.append("### skipped runs")
-        parts.append("\n".join(f"- {s['run_dir']}: {s['reason']}" for s in stats["skipped"]))
+        lines = [
+            f"- {s['run_dir']}: {s['reason']}" for s in stats["skipped"] if not s.get("unfinished")
+        ]
+        unfinished = [s["run_dir"] for s in stats["skipped"] if s.get("unfinished")]
+        if unfinished:  # one line however many: a sweep stopped early leaves many
+            lines.append(
+                f"- {len(unfinished)} unfinished run{'s' if len(unfinished) > 1 else ''} (no "
+                f"{EVAL_TAG}: killed or partial?), left out; --include-unfinished-runs scores "
+                f"them from their training returns, marked: " + ", ".join(unfinished)
+            )
+        parts.append("\n".join(lines))
     if stats["notes"]:
         parts.append("### notes")
         parts.append("\n".join(f"- {note}" for note in stats["notes"]))
     return "\n\n".join(parts)
 
 
+def write_whole(path: Path, write: Callable[[Path], object]) -> None:
+    """Write `path` through a hidden file beside it, then rename that over it: a call stopped
+    midway (Ctrl-C, a full disk) leaves the earlier file whole, never part of one."""
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        write(partial)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
 def write_scores_csv(runs: Sequence[ScoredRun], path: Path) -> None:
     """Every run's score and the tag it came from: itself a score table eval_stats reads."""
-    with open(path, "w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow([*CSV_COLUMNS, "tag", "origin"])
-        for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, r.origin)):
-            writer.writerow(
-                [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag, run.origin]
-            )
+
+    def write(partial):
+        with open(partial, "w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow([*CSV_COLUMNS, "tag", "origin"])
+            for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, r.origin)):
+                writer.writerow(
+                    [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag, run.origin]
+                )
+
+    write_whole(path, write)
 
 
 # ---------------------------------------------------------------------------------------
@@ -1197,7 +1308,12 @@ def label_room(labels: Sequence[str]) -> float:
 
 def save(figure: Figure, path: Path) -> Path:
     # zlib level 1: a third of the default's encoding time, for files about 20% larger.
-    figure.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
+    write_whole(
+        path,
+        lambda partial: figure.savefig(
+            partial, format="png", dpi=100, pil_kwargs={"compress_level": 1}
+        ),
+    )
     return path
 
 
@@ -1245,7 +1361,12 @@ def draw_interval_rows(ax, labels, estimates, colors) -> None:
 
 def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) -> Path:
     """IQM, mean, median and optimality gap of each algorithm with its 95% interval."""
-    labels = [e["algorithm"] + (" (1 run)" if e["degenerate_interval"] else "") for e in entries]
+    labels = [
+        e["algorithm"]
+        + (" (1 run)" if e["degenerate_interval"] else "")
+        + (f" ({e['n_unfinished']} unfinished)" if e.get("n_unfinished") else "")
+        for e in entries
+    ]
     figure, axes = new_figure(len(METRICS), 13, 1.5 + 0.45 * len(entries), left=label_room(labels))
     for ax, metric in zip(axes, METRICS, strict=True):
         draw_interval_rows(
@@ -1428,6 +1549,11 @@ def validate(args: Args) -> dict[str, tuple[float, float]]:
         raise SystemExit(f"error: --reps must be at least 1, got {args.reps}")
     if args.last_n is not None and args.last_n < 1:
         raise SystemExit(f"error: --last-n must be at least 1, got {args.last_n}")
+    if args.include_unfinished_runs and args.tag is not None:
+        raise SystemExit(
+            "error: --include-unfinished-runs goes without --tag: with --tag every run that logs "
+            "the tag is scored"
+        )
     if args.last_n is not None and args.score not in ("auto", "last-n"):
         raise SystemExit(
             f"error: --last-n {args.last_n} goes with --score last-n, not {args.score}"
@@ -1472,7 +1598,8 @@ def write_outputs(
     --out that refuses them is one error line."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "stats.json").write_text(json.dumps(stats, indent=2) + "\n")
+        text = json.dumps(stats, indent=2) + "\n"
+        write_whole(out_dir / "stats.json", lambda partial: partial.write_text(text))
         write_scores_csv(runs, out_dir / "scores.csv")
         plots = write_plots(jobs)
         # Removed after this call's files are written, so a failed call leaves the last results.
@@ -1497,14 +1624,28 @@ if __name__ == "__main__":
     if folders:
         run_folders = find_runs(folders, out_dir, pattern, args.env_id, args.algorithm)
         runs, skipped, notes = collect_runs(
-            run_folders, args.tag, score, last_n, args.include_eval_runs
+            run_folders,
+            args.tag,
+            score,
+            last_n,
+            args.include_eval_runs,
+            args.include_unfinished_runs,
         )
     for table in tables:
         runs += read_score_table(table, args.env_id, args.algorithm)
     if not runs:
         for entry in skipped:
             print(f"skipped {entry['run_dir']}: {entry['reason']}")
-        raise SystemExit(f"error: none of the {len(skipped)} run folders has a score (see stdout)")
+        unfinished = sum(bool(entry.get("unfinished")) for entry in skipped)
+        raise SystemExit(
+            f"error: none of the {len(skipped)} run folders has a score (see stdout)"
+            + (
+                f"; {unfinished} of them unfinished (no {EVAL_TAG}): --include-unfinished-runs "
+                f"scores them from {TRAIN_TAG}"
+                if unfinished
+                else ""
+            )
+        )
 
     stats, analysis_notes = analyse(runs, references, args.reps, args.seed, args.tau)
     stats["skipped"] = skipped
@@ -1514,6 +1655,8 @@ if __name__ == "__main__":
     stats["settings"] = {
         "inputs": list(args.inputs),
         "tag": args.tag,
+        "include_eval_runs": args.include_eval_runs,
+        "include_unfinished_runs": args.include_unfinished_runs,
         "score": score,
         "last_n": last_n,
         "reps": args.reps,

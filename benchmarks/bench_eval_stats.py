@@ -111,7 +111,9 @@ def bench_reading() -> None:
             shutil.copy(event_file, run / event_file.name)
 
         def read_all():
-            runs, skipped, _ = collect_runs(find_runs([str(root)], root / "_stats"))
+            # Training returns only: scored as unfinished runs, the same reading
+            found = find_runs([str(root)], root / "_stats")
+            runs, skipped, _ = collect_runs(found, include_unfinished_runs=True)
             assert len(runs) == READ_RUNS and not skipped and len(runs[0].curve[1]) == SCALARS
 
         seconds = best_of(3, read_all)

@@ -4,6 +4,7 @@ and every bad-input case). Event files are written here with SummaryWriter."""
 
 import csv
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -476,9 +477,11 @@ def cli_run(tmp_path_factory):
     (root / "_stats").mkdir()  # a previous output folder: never read as runs
     shutil.copytree(root / "Other-v0__a2c__0__1700000000", root / "_stats" / "Other-v0__a2c__9__1")
 
+    # --include-unfinished-runs: the Q-learning runs, without an evaluation, are scored and marked.
     result = run_cli(
-        root, "--reps", 400, "--random-score", "Custom-v0=-10", "--expert-score", "Custom-v0=90"
-    )
+        root, "--reps", 400, "--random-score", "Custom-v0=-10", "--expert-score", "Custom-v0=90",
+        "--include-unfinished-runs",
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     out = root / "_stats"
     with open(out / "scores.csv") as file:
@@ -543,10 +546,15 @@ def test_cli_bad_inputs_are_reported_not_fatal(cli_run):
     (warning,) = [note for note in stats["notes"] if note.startswith("warning:")]
     assert "Other-v0 / a2c holds seed 0 2 times" in warning and "1800000000" in warning
     assert group(stats, "Other-v0", "a2c")["n_runs"] == 3  # 2 runs and the copy, not _stats'
-    # Runs scored from training returns are named; so are groups of 3 runs or fewer.
+    # Unfinished runs, scored from training returns, are named and marked in the table; so are
+    # groups of 3 runs or fewer.
     (fallback,) = [note for note in stats["notes"] if "scored from" in note]
-    assert fallback.startswith("3 runs have no eval/episodic_return")
+    assert fallback.startswith("3 unfinished runs (no eval/episodic_return")
     assert all(f"qlearning_tabular__{seed}" in fallback for seed in range(3))
+    assert group(stats, "WindyGrid-v0", "qlearning_tabular")["n_unfinished"] == 3
+    assert group(stats, "WindyGrid-v0", "a2c")["n_unfinished"] == 0
+    assert "| qlearning_tabular | 3 (3 unfinished) |" in stdout and "| a2c | 4 |" in stdout
+    assert stats["settings"]["include_unfinished_runs"] is True
     (few,) = [note for note in stats["notes"] if "3 runs or fewer" in note]
     assert "Hopper-v5 / decision_transformer_eval" in few and "WindyGrid-v0 / a2c" not in few
 
@@ -964,3 +972,145 @@ def test_percentile_interval_is_numpys():
         np.testing.assert_allclose(
             es.percentile_interval(data), np.percentile(data, [2.5, 97.5], axis=0), rtol=1e-12
         )
+
+
+# --- unfinished runs, spreadsheets, files cut short -------------------------------------
+
+
+def test_unfinished_runs_are_left_out_unless_asked_and_marked_when_included(tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    for seed in range(3):  # finished: a final evaluation
+        write_run(runs, "WindyGrid-v0", "a2c", seed, [50.0 + seed], [10.0] * 5)
+    for seed in range(3, 5):  # killed before it: training returns only
+        write_run(runs, "WindyGrid-v0", "a2c", seed, (), [10.0] * 5)
+    result = cli_in_process(runs, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    assert a2c["n_runs"] == 3 and a2c["n_unfinished"] == 0
+    assert a2c["metrics"]["mean"]["point"] == 51.0
+    assert [s["unfinished"] for s in stats["skipped"]] == [True, True]
+    (line,) = [line for line in result.stdout.splitlines() if "unfinished run" in line]
+    assert line.startswith("- 2 unfinished runs (no eval/episodic_return: killed or partial?)")
+    assert "--include-unfinished-runs" in line and "a2c__3__" in line and "a2c__4__" in line
+    assert "| a2c | 3 |" in result.stdout
+
+    result = cli_in_process(runs, "--no-plots", "--reps", 10, "--include-unfinished-runs")
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    assert a2c["n_runs"] == 5 and a2c["n_unfinished"] == 2 and not stats["skipped"]
+    assert a2c["metrics"]["mean"]["point"] == pytest.approx((50 + 51 + 52 + 10 + 10) / 5)
+    assert "| a2c | 5 (2 unfinished) |" in result.stdout
+    found = es.find_runs([str(runs)], runs / "_stats")
+    scored, _, _ = es.collect_runs(found, include_unfinished_runs=True)
+    stats, _ = es.analyse(scored, es.parse_references([], []), 10, 1)
+    figures = captured_plots(monkeypatch, stats, scored, tmp_path)
+    labels = [
+        t.get_text()
+        for t in figures["interval_estimates_WindyGrid-v0.png"].axes[0].get_yticklabels()
+    ]
+    assert labels == ["a2c (2 unfinished)"]
+    # An explicit --tag scores every run that logs it: there is nothing to include.
+    result = cli_in_process(runs, "--tag", "charts/episodic_return", "--include-unfinished-runs")
+    assert_user_error(result, "--include-unfinished-runs goes without --tag")
+
+    killed = tmp_path / "killed"
+    write_run(killed, "WindyGrid-v0", "a2c", 0, (), [10.0] * 5)
+    result = cli_in_process(killed, "--no-plots", "--reps", 10)
+    assert_user_error(
+        result,
+        "none of the 1 run folders has a score (see stdout); 1 of them unfinished (no "
+        "eval/episodic_return): --include-unfinished-runs scores them from charts/episodic_return",
+    )
+
+
+TABLE = [("CartPole-v1", "a2c", 0, 1.5), ("CartPole-v1", "a2c", 1, 2.0)]
+SPREADSHEET_TABLES = {
+    "plain": b"env_id,algorithm,seed,score\nCartPole-v1,a2c,0,1.5\nCartPole-v1,a2c,1,2\n",
+    # Excel's "CSV UTF-8": a byte-order mark, CRLF, empty lines at the end
+    "utf-8 bom, crlf": b"\xef\xbb\xbfenv_id,algorithm,seed,score\r\n"
+    b"CartPole-v1,a2c,0,1.5\r\nCartPole-v1,a2c,1,2\r\n\r\n\r\n",
+    # European Excel: `;` and a decimal comma, quoted headers, formatted empty rows
+    "semicolon": b'\xef\xbb\xbf"env_id";"algorithm";"seed";"score"\r\n'
+    b"CartPole-v1;a2c;0;1,5\r\nCartPole-v1;a2c;1;2\r\n;;;\r\n;;;\r\n",
+    "sep= line": b"sep=;\r\nenv_id;algorithm;seed;score\r\nCartPole-v1;a2c;0;1,5\r\n"
+    b"CartPole-v1;a2c;1;2,0\r\n",
+    # Excel's "Unicode Text": UTF-16 with a byte-order mark, tabs
+    "utf-16 tabs": "env_id\talgorithm\tseed\tscore\r\nCartPole-v1\ta2c\t0\t1,5\r\n"
+    "CartPole-v1\ta2c\t1\t2\r\n".encode("utf-16"),
+    "padded, trailing comma": b" env_id , Algorithm ,seed,score,\n"
+    b"CartPole-v1,a2c,0,1.5,\nCartPole-v1,a2c,1,2,\n",
+}
+
+
+@pytest.mark.parametrize("name", SPREADSHEET_TABLES)
+def test_score_tables_as_spreadsheets_save_them(tmp_path, name):
+    table = tmp_path / "scores.csv"
+    table.write_bytes(SPREADSHEET_TABLES[name])
+    if name.startswith("padded"):  # a header is matched as written, spaces aside
+        with pytest.raises(SystemExit, match="no column algorithm .*its header, split at ','"):
+            es.read_score_table(table, None, None)
+        runs = es.read_score_table(table, None, "a2c")
+    else:
+        runs = es.read_score_table(table, None, None)
+    assert [(r.env_id, r.algorithm, r.seed, r.score) for r in runs] == TABLE
+    first_line = 3 if name == "sep= line" else 2
+    assert [r.origin for r in runs] == [f"{table} line {first_line + i}" for i in range(2)]
+
+
+def test_score_tables_spreadsheets_get_wrong_are_one_clear_line(tmp_path):
+    cases = {
+        # the bug report: "no column env_id" for a table saved with a byte-order mark
+        "bom.csv": (b"\xef\xbb\xbfenv_id,algorithm,seed,score\r\nCartPole-v1,a2c,0,1.5\r\n", None),
+        "latin1.csv": (
+            "env_id,algorithm,seed,score\nCartPole-v1,réinforce,0,1.5\n".encode("latin-1"),
+            "latin1.csv: not UTF-8 text (byte 0xe9 on line 2): save it as CSV UTF-8",
+        ),
+        "decimal_comma.csv": (
+            b"env_id,algorithm,seed,score\nCartPole-v1,a2c,0,1,5\n",
+            "decimal_comma.csv line 2: 5 cells under a header of 4 (split at ','; a decimal "
+            "comma needs ';' or tabs)",
+        ),
+        "blank_line_then_bad.csv": (
+            b"env_id,algorithm,seed,score\n\nCartPole-v1,a2c,0,x\n",
+            "blank_line_then_bad.csv line 3: needs an env_id",  # the line a spreadsheet shows
+        ),
+    }
+    for name, (content, message) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        result = cli_in_process(
+            tmp_path / name, "--no-plots", "--reps", 10, "--out", tmp_path / "o"
+        )
+        if message is None:
+            assert result.returncode == 0, result.stderr
+            assert "| a2c | 1 |" in result.stdout
+        else:
+            assert_user_error(result, message)
+
+
+def test_zeros_after_the_last_record_are_a_cut_not_corruption(tmp_path):
+    """A machine that crashed may leave allocated but unwritten blocks: zeros."""
+    run = write_run(tmp_path, "CartPole-v1", "a2c", 0, [5.0, 7.0])
+    path = event_file(run)
+    path.write_bytes(path.read_bytes() + bytes(4096))
+    notes = []
+    assert es.read_run_scalars(run, notes)["eval/episodic_return"][1].tolist() == [5.0, 7.0]
+    assert len(notes) == 1 and "cut short" in notes[0]
+    path.write_bytes(path.read_bytes()[:-4096] + bytes(100) + b"x")  # not only zeros: corrupt
+    with pytest.raises(es.CorruptEventFile, match="fails its checksum"):
+        es.read_run_scalars(run, [])
+
+
+def test_outputs_are_written_whole_or_not_at_all(tmp_path):
+    path = tmp_path / "stats.json"
+    path.write_text("earlier, whole")
+
+    def stopped(partial):
+        partial.write_text("half of")
+        raise KeyboardInterrupt  # Ctrl-C in the middle of the write
+
+    with pytest.raises(KeyboardInterrupt):
+        es.write_whole(path, stopped)
+    assert path.read_text() == "earlier, whole" and os.listdir(tmp_path) == ["stats.json"]
+    es.write_whole(path, lambda partial: partial.write_text("new"))
+    assert path.read_text() == "new" and os.listdir(tmp_path) == ["stats.json"]
