@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -41,6 +42,9 @@ SEED_MAX = 2**32 - 1  # NumPy's np.random.seed refuses anything outside [0, 2**3
 # How long an interrupted run gets to write its logs after SIGTERM, before SIGKILL.
 GRACE_SECONDS = 5.0
 POLL_SECONDS = 0.05  # how often the local backend looks for finished runs
+STOP_CHECK_SECONDS = 0.5  # how often a Ray task asks whether the sweep was interrupted
+# Gymnasium's "module:EnvId" makes EnvId: eval_stats names the task without the module.
+MODULE_PREFIX = re.compile(r"^[A-Za-z_][\w.]*:")
 
 
 @dataclass
@@ -134,6 +138,9 @@ def script_problem(script: str) -> str | None:
             f"{script} is not an algorithm script (a .py file of the repository root with an "
             "Args dataclass that prints a summary line)"
         )
+    lacking = [flag for flag in SWEEP_FLAGS if flag not in (script_flags(path) or SWEEP_FLAGS)]
+    if lacking:
+        return f"{script} has no {', '.join(lacking)}, which the sweep sets on every run"
     return None
 
 
@@ -192,6 +199,10 @@ def check_args(args: Args) -> None:
     problems = [f"--scripts: {p}" for p in script_problems.values() if p]
     seeds = args.seeds or ()
     repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})
+    twice = {
+        flag: sorted({value for value in values if values.count(value) > 1})
+        for flag, values in (("--scripts", args.scripts), ("--env-ids", args.env_ids))
+    }
     problems += [
         message
         for bad, message in [
@@ -203,6 +214,8 @@ def check_args(args: Args) -> None:
             (any(not 0 <= seed <= SEED_MAX for seed in seeds),
              "--seeds must all be in [0, 2**32 - 1] (NumPy's seed range)"),
             (bool(repeated), f"--seeds: {', '.join(map(str, repeated))} given more than once"),
+            *((bool(values), f"{flag}: {', '.join(values)} given more than once")
+              for flag, values in twice.items()),
             (args.seeds is None and args.num_seeds < 1, "--num-seeds must be at least 1"),
             (args.start_seed < 0, "--start-seed must be >= 0"),
             (args.seeds is None and args.start_seed + args.num_seeds - 1 > SEED_MAX,
@@ -270,9 +283,12 @@ def plan(args: Args) -> list[Job]:
     ]  # fmt: skip
 
 
-class Interrupted(BaseException):
-    """SIGINT or SIGTERM: stop the sweep. A BaseException, as KeyboardInterrupt is, so that no
-    `except Exception` (connect_ray's, say) mistakes it for a failure."""
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM: stop the sweep. No `except Exception` (connect_ray's, say) mistakes
+    it for a failure. A KeyboardInterrupt, because Ray's blocking calls (ray.wait, ray.get)
+    turn that, and only that, into an exception of their own (a plain KeyboardInterrupt):
+    another exception raised by the handler inside them is printed and dropped, and the sweep
+    would wait on with both signals ignored."""
 
     def __init__(self, signum: int):
         super().__init__(signum)
@@ -280,12 +296,13 @@ class Interrupted(BaseException):
 
 
 class Interrupts:
-    """SIGINT and SIGTERM as Interrupted in the main thread, once `catch` has been called.
-    Inside `held()` one is kept back until the block ends: a run being started is recorded
-    before the interrupt, so it is ended too, not left running."""
+    """SIGINT and SIGTERM as Interrupted in the main thread, once `catch` has been called;
+    `signum` keeps the first, for the exit status. Inside `held()` one is kept back until the
+    block ends: a run being started is recorded before the interrupt, so it is ended too, not
+    left running."""
 
     def __init__(self):
-        self.holding, self.held_signum = False, None
+        self.holding, self.held_signum, self.signum = False, None, None
 
     def catch(self) -> None:
         for name in (signal.SIGINT, signal.SIGTERM):
@@ -295,6 +312,7 @@ class Interrupts:
         # A second Ctrl-C must not cut short the ending of the runs that are going.
         for name in (signal.SIGINT, signal.SIGTERM):
             signal.signal(name, signal.SIG_IGN)
+        self.signum = signum
         if self.holding:
             self.held_signum = signum
             return
@@ -315,8 +333,10 @@ INTERRUPTS = Interrupts()
 
 
 def start_run(command: list[str], runs_dir: str, cwd: str, output) -> subprocess.Popen:
-    """Start one script, its output (stdout and stderr) into the open file `output`."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")  # one core a run: runs go in parallel
+    """Start one script, its output (stdout and stderr) into the open file `output` as it is
+    printed (unbuffered: a run stopped or killed leaves every line it printed there)."""
+    # one core a run: runs go in parallel
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     return subprocess.Popen(
         [sys.executable, *command, "--runs-dir", runs_dir],
         cwd=cwd,
@@ -359,14 +379,23 @@ def read_output(output) -> str:
     return output.read().decode(errors="replace")
 
 
-def run_job(command: list[str], runs_dir: str, cwd: str) -> tuple[int, str]:
+def run_job(
+    command: list[str], runs_dir: str, cwd: str, stopped: Callable[[], bool] = lambda: False
+) -> tuple[int, str]:
     """Run one script to completion (a Ray task); return its exit status and its whole output.
+    Once `stopped()` (asked every STOP_CHECK_SECONDS) says so, it ends the run (SIGTERM: the
+    script writes its logs and says where it got to) and returns what the run printed.
     Interrupted (a cancelled task gets KeyboardInterrupt), it ends the run first."""
     with tempfile.TemporaryFile() as output:
         process = start_run(command, runs_dir, cwd, output)
         try:
+            asked = time.monotonic()
             while process.poll() is None:  # a sleep, unlike a wait, sees the interrupt at once
                 time.sleep(POLL_SECONDS)
+                if time.monotonic() - asked >= STOP_CHECK_SECONDS:
+                    asked = time.monotonic()
+                    if stopped():
+                        end_runs([process])
         except BaseException:
             end_runs([process])
             raise
@@ -380,10 +409,34 @@ def parse_summary(output: str) -> dict[str, str] | None:
     return dict(item.split("=", 1) for item in lines[-1].split()[1:])
 
 
-def run_remote(command: list[str]) -> tuple[int, str, dict[str, bytes]]:
-    """A Ray task: run in a scratch folder, send back the output and the run folder's files."""
+class StopFlag:
+    """A Ray actor the driver sets on an interrupt; the tasks ask it. ray.cancel would raise
+    KeyboardInterrupt in a running task and drop whatever it returned: its run's output and
+    folder would be lost."""
+
+    def __init__(self):
+        self.stopped = False
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    def is_set(self) -> bool:
+        return self.stopped
+
+
+def run_remote(command: list[str], flag=None) -> tuple[int | None, str, dict[str, bytes]]:
+    """A Ray task: run in a scratch folder, send back the output and the run folder's files;
+    once the sweep is stopped (`flag`, a StopFlag actor), it ends the run and sends back what
+    it has, and a task that starts after that runs nothing (exit status None)."""
+    import ray
+
+    def stopped():
+        return flag is not None and ray.get(flag.is_set.remote())
+
+    if stopped():
+        return None, "", {}
     with tempfile.TemporaryDirectory() as scratch:
-        returncode, output = run_job(command, scratch, os.getcwd())
+        returncode, output = run_job(command, scratch, os.getcwd(), stopped)
         files = {
             str(path.relative_to(scratch)): path.read_bytes()
             for path in Path(scratch).rglob("*")
@@ -410,15 +463,18 @@ def receive_run_folder(files: dict[str, bytes], runs_dir: Path) -> str | None:
     return str(target)
 
 
-def local_backend(jobs: list[Job], args: Args):
-    """Yield (job, exit status, output, run folder) as runs finish, `--workers` at a time. Closed
-    early (an interrupt), it starts nothing more and ends the runs that are going."""
-    queue, running = list(jobs), {}  # process -> (job, its output file)
+def local_backend(jobs: list[Job], args: Args, logs: Path, stopped: list[Job]):
+    """Yield (job, exit status, output, run folder) as runs finish, `--workers` at a time; each
+    run's output goes into its log in `logs` as it is printed. Closed early (an interrupt), it
+    starts nothing more and ends the runs that are going (their logs then end with the line
+    that says how far they got), listing them in `stopped`."""
+    queue, running = list(jobs), {}  # process -> (job, its log file)
     try:
         while queue or running:
             while queue and len(running) < args.workers:
                 with INTERRUPTS.held():
-                    job, output = queue.pop(0), tempfile.TemporaryFile()  # noqa: SIM115
+                    job = queue.pop(0)
+                    output = open(logs / f"{job.name}.log", "w+b")  # noqa: SIM115
                     running[start_run(job.command, args.runs_dir, str(ROOT), output)] = job, output
             finished = [process for process in running if process.poll() is not None]
             if not finished:
@@ -431,8 +487,9 @@ def local_backend(jobs: list[Job], args: Args):
                 yield job, process.returncode, text, summary and summary.get("run_dir")
     finally:
         end_runs(list(running))
-        for _, output in running.values():
+        for job, output in running.values():
             output.close()
+            stopped.append(job)
 
 
 def ray_excludes(runs_dir: str, root: Path = ROOT) -> list[str]:
@@ -491,27 +548,49 @@ def connect_ray(args: Args) -> None:
         ) from None
 
 
-def ray_backend(jobs: list[Job], args: Args):
-    """Yield (job, exit status, output, run folder) as Ray tasks finish (after connect_ray)."""
+def ray_backend(jobs: list[Job], args: Args, logs: Path, stopped: list[Job]):
+    """Yield (job, exit status, output, run folder) as Ray tasks finish (after connect_ray);
+    each task's output is written to its log in `logs` and its run folder under --runs-dir
+    as it comes back. Closed early (an interrupt), it sets the StopFlag: a queued task runs
+    nothing, a running one ends its run and sends back its output and folder, which are kept
+    likewise (the job listed in `stopped`)."""
     import ray
 
-    pending = []
+    def receive(job, result):
+        returncode, output, files = result
+        (logs / f"{job.name}.log").write_text(output)
+        run_dir = receive_run_folder(files, Path(args.runs_dir)) if files else None
+        return job, returncode, output, run_dir if returncode == 0 else None
+
+    pending, flag = [], None
     try:
+        flag = ray.remote(num_cpus=0)(StopFlag).remote()
         task = ray.remote(num_cpus=1)(run_remote)
-        refs = {task.remote(job.command): job for job in jobs}
+        refs = {task.remote(job.command, flag): job for job in jobs}
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
-            returncode, output, files = ray.get(done[0])
-            run_dir = receive_run_folder(files, Path(args.runs_dir)) if returncode == 0 else None
-            yield refs[done[0]], returncode, output, run_dir
+            try:
+                result = ray.get(done[0])
+            except ray.exceptions.RayError as error:  # a worker lost, say: that run failed
+                first_line = (str(error).strip().splitlines() or [""])[0]
+                result = 1, f"the Ray task failed: {type(error).__name__}: {first_line}\n", {}
+            yield receive(refs[done[0]], result)
     finally:
-        # Closed early: a queued task never starts, a running one gets KeyboardInterrupt, on
-        # which its run_job ends the run; give them that long before Ray goes down.
-        for ref in pending:
-            ray.cancel(ref)
         if pending:
-            ray.wait(pending, num_returns=len(pending), timeout=GRACE_SECONDS + 2)
+            flag.stop.remote()
+            # A run gets GRACE_SECONDS after its SIGTERM; then its files travel back.
+            done, late = ray.wait(
+                pending, num_returns=len(pending), timeout=STOP_CHECK_SECONDS + GRACE_SECONDS + 10
+            )
+            for ref in done:
+                with contextlib.suppress(ray.exceptions.RayError):
+                    result = ray.get(ref)
+                    if result[0] is not None:  # None: it started after the stop, ran nothing
+                        receive(refs[ref], result)
+                        stopped.append(refs[ref])
+            for ref in late:
+                ray.cancel(ref, force=True)
         ray.shutdown()
 
 
@@ -558,6 +637,35 @@ def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> s
     return "\n".join(lines)
 
 
+def summary_key(run_dir: str) -> tuple[str, str]:
+    """(task, algorithm) of a run folder as eval_stats names them: its env id without a module
+    prefix and its exp_name (the script's name unless --extra-args gives an --exp-name)."""
+    env_id, exp_name, _, _ = Path(run_dir).name.rsplit("__", 3)
+    return MODULE_PREFIX.sub("", env_id, count=1), exp_name
+
+
+def statistics(run_dirs: list[str], summaries: dict, sweep_dir: Path, reps: int):
+    """eval_stats over the finished runs, its table printed; (its command, exit status, output)
+    where it failed, else None. In its own process group: after a Ctrl-C the sweep ignores a
+    second one while it prints what finished, and eval_stats must not get it either."""
+    stats_dir, stats_log = sweep_dir / "stats", sweep_dir / "eval_stats.log"
+    command = ["eval_stats.py", *run_dirs, "--out", str(stats_dir), "--reps", str(reps)]
+    result = subprocess.run(
+        [sys.executable, *command],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        start_new_session=os.name == "posix",
+    )
+    stats_log.write_text(result.stdout + result.stderr)
+    if result.returncode != 0:
+        return command, result.returncode, stats_log, result.stdout + result.stderr
+    stats = json.loads((stats_dir / "stats.json").read_text())
+    print("\n" + head_to_head(stats, summaries))
+    print(f"\nstatistics and plots: {stats_dir}; eval_stats output: {stats_log}")
+    return None
+
+
 if __name__ == "__main__":
     args = parse_args(sys.argv[1:])
     check_args(args)
@@ -570,7 +678,8 @@ if __name__ == "__main__":
     check_runs_dir(args.runs_dir)
     sys.stdout.reconfigure(line_buffering=True)  # progress as it happens, also through a pipe
     INTERRUPTS.catch()
-    sweep_dir, finished, failures = None, 0, []
+    sweep_dir, failures, stopped = None, [], []
+    run_dirs, summaries, finished = [], {}, 0
     try:
         if args.backend == "ray":
             connect_ray(args)  # before the sweep folder: a failed start leaves nothing behind
@@ -580,24 +689,21 @@ if __name__ == "__main__":
         sweep_dir = Path(args.runs_dir) / f"_benchmark__{int(time.time())}"
         while sweep_dir.exists():
             sweep_dir = sweep_dir.with_name(sweep_dir.name + "_")
-        (sweep_dir / "logs").mkdir(parents=True)
-        print(f"{len(jobs)} runs, {args.backend} backend; logs in {sweep_dir / 'logs'}")
+        logs = sweep_dir / "logs"
+        logs.mkdir(parents=True)
+        print(f"{len(jobs)} runs, {args.backend} backend; logs in {logs}")
 
         started = time.perf_counter()
-        run_dirs, summaries = [], {}
         # closing: an interrupt between two results still ends the backend's runs
-        with contextlib.closing(backend(jobs, args)) as results:
+        with contextlib.closing(backend(jobs, args, logs, stopped)) as results:
             for job, returncode, output, run_dir in results:
-                log = sweep_dir / "logs" / f"{job.name}.log"
-                log.write_text(output)
                 finished += 1
                 if returncode == 0 and run_dir:
                     run_dirs.append(run_dir)
-                    key = (job.env_id, Path(job.script).stem)
-                    summaries.setdefault(key, []).append(parse_summary(output))
+                    summaries.setdefault(summary_key(run_dir), []).append(parse_summary(output))
                     status = "ok    "
                 else:
-                    failures.append((job, returncode, log, output))
+                    failures.append((job, returncode, logs / f"{job.name}.log", output))
                     status = "FAILED"
                 elapsed = time.perf_counter() - started
                 eta = elapsed / finished * (len(jobs) - finished)
@@ -607,38 +713,37 @@ if __name__ == "__main__":
                 )
 
         if run_dirs:
-            stats_dir, stats_log = sweep_dir / "stats", sweep_dir / "eval_stats.log"
-            command = [
-                "eval_stats.py",
-                *run_dirs,
-                "--out",
-                str(stats_dir),
-                "--reps",
-                str(args.stats_reps),
-            ]
-            result = subprocess.run(
-                [sys.executable, *command], cwd=ROOT, capture_output=True, text=True
-            )
-            stats_log.write_text(result.stdout + result.stderr)
-            if result.returncode == 0:
-                stats = json.loads((stats_dir / "stats.json").read_text())
-                print("\n" + head_to_head(stats, summaries))
-                print(f"\nstatistics and plots: {stats_dir}; eval_stats output: {stats_log}")
-            else:
-                job = Job("-", "eval_stats.py", -1, command)
-                failures.append((job, result.returncode, stats_log, result.stdout + result.stderr))
-    except Interrupted as stop:
+            failed = statistics(run_dirs, summaries, sweep_dir, args.stats_reps)
+            if failed:
+                command, returncode, stats_log, output = failed
+                failures.append(
+                    (Job("-", "eval_stats.py", -1, command), returncode, stats_log, output)
+                )
+    except KeyboardInterrupt:  # Interrupted, or the KeyboardInterrupt ray.wait makes of it
+        signum = INTERRUPTS.signum or signal.SIGINT
         if sweep_dir is None:
             print("interrupted before any run started", file=sys.stderr)
+        elif finished == len(jobs):
+            print(
+                f"interrupted while computing the statistics: {finished} of {len(jobs)} runs "
+                f"finished; their logs are in {logs}",
+                file=sys.stderr,
+            )
         else:
-            failed = sum(job.script != "eval_stats.py" for job, *_ in failures)
+            failed = len(failures)
+            not_started = len(jobs) - finished - len(stopped)
             print(
                 f"interrupted: {finished} of {len(jobs)} runs finished"
                 + (f" ({failed} of them failed)" if failed else "")
-                + f"; their logs are in {sweep_dir / 'logs'}",
+                + (f", {len(stopped)} stopped" if stopped else "")
+                + (f", {not_started} not started" if not_started else "")
+                + f"; the logs of the {finished + len(stopped)} that ran are in {logs}"
+                + ("; the table of the finished runs follows" if run_dirs else ""),
                 file=sys.stderr,
             )
-        raise SystemExit(128 + stop.signum) from None
+            if run_dirs:
+                statistics(run_dirs, summaries, sweep_dir, args.stats_reps)
+        raise SystemExit(128 + signum) from None
     for job, returncode, log, output in failures:
         tail = "\n    ".join(output.strip().splitlines()[-5:])
         status = f"exit {returncode}" if returncode else "exit 0 without a summary line"

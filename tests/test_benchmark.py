@@ -3,6 +3,7 @@
 import dataclasses
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -409,7 +410,8 @@ def test_an_interrupt_stops_the_sweep(tmp_path, sig):
     runs = tmp_path / "runs"
     sweep = subprocess.Popen(
         [sys.executable, "benchmark.py", "--scripts", "qlearning_tabular.py", "--seeds", "0", "1",
-         "2", "3", "--workers", "1", f"--extra-args={TINY}", "--runs-dir", str(runs)],
+         "2", "3", "--workers", "1", f"--extra-args={TINY}", "--runs-dir", str(runs),
+         "--stats-reps", "100"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, OMP_NUM_THREADS="1"),
     )  # fmt: skip
@@ -426,10 +428,17 @@ def test_an_interrupt_stops_the_sweep(tmp_path, sig):
     assert sweep.returncode == 128 + sig
     (sweep_dir,) = runs.glob("_benchmark__*")
     logs = sweep_dir / "logs"
-    assert stderr.strip() == f"interrupted: 1 of 4 runs finished; their logs are in {logs}"
+    assert stderr.strip() == (
+        f"interrupted: 1 of 4 runs finished, 1 stopped, 2 not started; the logs of the 2 that "
+        f"ran are in {logs}; the table of the finished runs follows"
+    )
     assert "Traceback" not in stdout and "[2/4]" not in stdout
-    assert [p.name for p in logs.iterdir()] == ["WindyGrid-v0__qlearning_tabular__0.log"]
+    assert "| WindyGrid-v0 | qlearning_tabular | 1 |" in stdout  # the finished run's table
+    assert sorted(p.name for p in logs.iterdir()) == [
+        "WindyGrid-v0__qlearning_tabular__0.log", "WindyGrid-v0__qlearning_tabular__1.log"
+    ]  # fmt: skip
     assert "summary " in (logs / "WindyGrid-v0__qlearning_tabular__0.log").read_text()
+
     # The finished run and perhaps the interrupted one: no queued run started.
     assert "WindyGrid-v0__qlearning_tabular__0" in completed_runs(runs)
     assert set(completed_runs(runs)) <= {f"WindyGrid-v0__qlearning_tabular__{s}" for s in (0, 1)}
@@ -480,3 +489,158 @@ def test_ray_backend_gives_the_same_runs_as_local(local_sweep, tmp_path):
         assert read_scalars(folder).keys() == read_scalars(local[name]).keys()
         for tag in ["charts/episodic_return", "eval/episodic_return"]:
             assert read_scalars(folder)[tag] == read_scalars(local[name])[tag]
+
+
+# A stand-in for an algorithm script that follows the conventions (Args with --seed, --env-id,
+# --runs-dir and the budgets, a progress line, interrupts, the summary line last) in a few
+# lines and without torch: it logs an evaluation of 100 * (seed + 1) and, for --wait-seed,
+# runs until it is stopped.
+STAND_IN = """\"\"\"A stand-in algorithm script.\"\"\"
+
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import tyro
+from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    seed: int = 1
+    env_id: str = "Hopper-v5"
+    total_episodes: int | None = None
+    total_timesteps: int | None = 1000
+    runs_dir: str = "runs"
+    wait_seed: int = -1
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(run_dir)
+    writer = EventFileWriter(run_dir)
+    score = 100.0 * (args.seed + 1)
+    try:
+        print(f"[ 50%] episode=1 global_step=500 mean_return={score} SPS=1000")
+        if args.seed == args.wait_seed:
+            open(os.path.join(run_dir, "waiting"), "w").close()
+            while True:
+                time.sleep(0.01)
+        for episode in range(2):
+            value = summary_pb2.Summary.Value(tag="eval/episodic_return", simple_value=score)
+            summary = summary_pb2.Summary(value=[value])
+            writer.add_event(event_pb2.Event(step=episode, summary=summary))
+    except KeyboardInterrupt:
+        writer.close()
+        print(f"interrupted at global_step=500: {run_dir} keeps the logs", file=sys.stderr)
+        raise SystemExit(130) from None
+    writer.close()
+    print(f"summary eval_mean_return={score:.4f} train_seconds=0.0100 run_dir={run_dir}")
+"""
+OFF_POLICY = ("td3_continuous_action.py", "sac_continuous_action.py")
+
+
+def repository_with_stand_ins(tmp_path: Path) -> Path:
+    """A copy of benchmark.py and eval_stats.py beside stand-ins named as scripts the
+    repository does not hold yet: benchmark finds scripts beside itself."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    for name in ("benchmark.py", "eval_stats.py"):
+        shutil.copy(ROOT / name, repo / name)
+    for name in OFF_POLICY:
+        (repo / name).write_text(STAND_IN)
+    return repo
+
+
+def test_any_script_that_follows_the_conventions_is_benchmarked(tmp_path):
+    repo = repository_with_stand_ins(tmp_path)
+    result = subprocess.run(
+        [sys.executable, "benchmark.py", "--scripts", *OFF_POLICY, "--env-ids", "Hopper-v5",
+         "--seeds", "0", "1", "--runs-dir", str(tmp_path / "runs"), "--stats-reps", "100",
+         "--extra-args", "--total-timesteps 2000"],
+        cwd=repo, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert len(re.findall(r"^\[\d/4\] ok", result.stdout, re.M)) == 4
+    table = [line for line in result.stdout.splitlines() if line.startswith("| Hopper-v5")]
+    assert [row.split("|")[2:4] for row in table] == [
+        [" sac_continuous_action ", " 2 "],
+        [" td3_continuous_action ", " 2 "],
+    ]
+    assert all("150.00 [100.00, 200.00]" in row for row in table)  # mean of 100 and 200
+    # The same conventions checked before any run: the sweep's own flags, the budgets.
+    (repo / "no_runs_dir.py").write_text(STAND_IN.replace('    runs_dir: str = "runs"\n', ""))
+    bad = subprocess.run(
+        [sys.executable, "benchmark.py", "--scripts", "no_runs_dir.py", "--dry-run"],
+        cwd=repo, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert_user_error(
+        bad, "--scripts: no_runs_dir.py has no --runs-dir, which the sweep sets on every run"
+    )
+
+
+@needs_proc
+def test_an_interrupt_keeps_the_output_of_the_runs_it_stops(tmp_path):
+    """Each run's output goes to its log as it is printed: a stopped run's log holds its
+    progress and the line that says where it stopped, and the finished runs get their table."""
+    repo, runs = repository_with_stand_ins(tmp_path), tmp_path / "runs"
+    sweep = subprocess.Popen(
+        [sys.executable, "benchmark.py", "--scripts", *OFF_POLICY, "--env-ids", "Hopper-v5",
+         "--seeds", "0", "1", "--workers", "2", "--extra-args=--wait-seed 1",
+         "--runs-dir", str(runs), "--stats-reps", "100"],
+        cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    printed = ""
+    for line in sweep.stdout:  # seed 0 of each finishes; seed 1 of each waits to be stopped
+        printed += line
+        if line.startswith("[2/4]"):
+            break
+    (sweep_dir,) = runs.glob("_benchmark__*")
+    waiting = [sweep_dir / "logs" / f"Hopper-v5__{Path(s).stem}__1.log" for s in OFF_POLICY]
+    deadline = time.monotonic() + 120
+    while not all(log.is_file() and "[ 50%]" in log.read_text() for log in waiting):
+        assert time.monotonic() < deadline and sweep.poll() is None, printed
+        time.sleep(0.05)
+    sweep.send_signal(signal.SIGINT)
+    stdout, stderr = sweep.communicate(timeout=120)
+    stdout = printed + stdout
+    assert sweep.returncode == 130, stdout + stderr
+    logs = sweep_dir / "logs"
+    assert stderr.strip() == (
+        f"interrupted: 2 of 4 runs finished, 2 stopped; the logs of the 4 that ran are in "
+        f"{logs}; the table of the finished runs follows"
+    )
+    for log in waiting:
+        text = log.read_text()
+        assert text.startswith("[ 50%] episode=1") and "interrupted at global_step=500" in text
+    table = [line for line in stdout.splitlines() if line.startswith("| Hopper-v5")]
+    assert [row.split("|")[2:4] for row in table] == [
+        [" sac_continuous_action ", " 1 "],
+        [" td3_continuous_action ", " 1 "],
+    ]
+    assert "Traceback" not in stdout + stderr
+
+
+def test_a_stopped_ray_task_ends_its_run_and_keeps_its_output(tmp_path):
+    """run_job, as a Ray task runs it once the sweep's StopFlag is set (no Ray needed here)."""
+    script = tmp_path / "algo.py"
+    script.write_text(STAND_IN)
+    command = [str(script), "--seed", "3", "--wait-seed", "3"]
+
+    def stopped():  # once the run printed its first line, as a Ctrl-C would come
+        deadline = time.monotonic() + 60
+        while not any(tmp_path.glob("runs/*/waiting")):
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.05)
+        return True
+
+    returncode, output = benchmark.run_job(command, str(tmp_path / "runs"), str(tmp_path), stopped)
+    assert returncode == 130
+    assert output.startswith("[ 50%] episode=1") and "interrupted at global_step=500" in output
