@@ -83,6 +83,8 @@ BAD_ARGS = [
      "--extra-args: reinforce.py has no flag --start-e"),
     (["--scripts", "a2c.py", "--extra-args=--no-total-episodes --lr 1"],
      "--extra-args: a2c.py has no flags --no-total-episodes, --lr"),
+    (["--scripts", "a2c.py", "ppo.py", "a2c.py"], "--scripts: a2c.py given more than once"),
+    (["--env-ids", "CartPole-v1", "CartPole-v1"], "--env-ids: CartPole-v1 given more than once"),
     (["--workers", "0"], "--workers must be at least 1"),
     (["--ray-address", "ray://head:10001"], "--ray-address needs --backend ray"),
 ]  # fmt: skip
@@ -273,6 +275,14 @@ def test_head_to_head_ranks_by_the_exact_expected_return_within_each_env():
     }
     rows = benchmark.head_to_head(stats, summaries).splitlines()[2:]
     assert [row.split("|")[2].strip() for row in rows] == ["exact", "noisy", "b", "a"]
+
+
+def test_summaries_are_keyed_as_eval_stats_names_the_runs():
+    # --extra-args "--exp-name x" names the runs' algorithm x; a module prefix names no task
+    assert benchmark.summary_key("/r/envs:WindyGrid-v0__x__3__1700000000") == ("WindyGrid-v0", "x")
+    assert benchmark.summary_key("r/Hopper-v5__td3_continuous_action__0__1") == (
+        "Hopper-v5", "td3_continuous_action"
+    )  # fmt: skip
 
 
 def test_help_prints_each_default_once(capsys):
@@ -644,3 +654,6 @@ def test_a_stopped_ray_task_ends_its_run_and_keeps_its_output(tmp_path):
     returncode, output = benchmark.run_job(command, str(tmp_path / "runs"), str(tmp_path), stopped)
     assert returncode == 130
     assert output.startswith("[ 50%] episode=1") and "interrupted at global_step=500" in output
+    # Ray's ray.wait turns a KeyboardInterrupt raised by a signal handler into its own and drops
+    # any other exception: the sweep's must be one, or a Ctrl-C in a Ray sweep does nothing.
+    assert issubclass(benchmark.Interrupted, KeyboardInterrupt)
