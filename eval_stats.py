@@ -1251,9 +1251,9 @@ def report(stats: dict, references: dict, reps: int, seed: int) -> str:
 
 
 def write_whole(path: Path, write: Callable[[Path], object]) -> None:
-    """Write `path` through a hidden file beside it, then rename that over it: a call stopped
+    """Write `path` through `path.partial` beside it, then rename that over it: a call stopped
     midway (Ctrl-C, a full disk) leaves the earlier file whole, never part of one."""
-    partial = path.with_name(f".{path.name}.partial")
+    partial = path.with_name(path.name + ".partial")
     try:
         write(partial)
         os.replace(partial, path)
