@@ -737,7 +737,11 @@ if __name__ == "__main__":
                 + (f" ({failed} of them failed)" if failed else "")
                 + (f", {len(stopped)} stopped" if stopped else "")
                 + (f", {not_started} not started" if not_started else "")
-                + f"; the logs of the {finished + len(stopped)} that ran are in {logs}"
+                + (
+                    f"; the logs of the {finished + len(stopped)} that ran are in {logs}"
+                    if finished or stopped
+                    else ""
+                )
                 + ("; the table of the finished runs follows" if run_dirs else ""),
                 file=sys.stderr,
             )

@@ -45,6 +45,7 @@ holds exactly this call's results.
 """
 
 import csv
+import io
 import json
 import math
 import multiprocessing
@@ -588,19 +589,19 @@ def table_text(path: Path) -> str:
         ) from None
 
 
-def table_dialect(lines: list[str]) -> tuple[str, int]:
-    """The delimiter of a score table and how many lines precede its header: Excel's `sep=;`
+def table_dialect(text: str) -> tuple[str, bool]:
+    """The delimiter of a score table and whether a line precedes its header: Excel's `sep=;`
     line names it; otherwise it is the one of `,` `;` tab that splits the header into the most
     of CSV_COLUMNS (European Excel writes `;`, Unicode Text tabs), then into the most cells."""
-    first = lines[0].strip() if lines else ""
+    first = text.split("\n", 1)[0].strip()
     if re.fullmatch(r"sep=.", first):
-        return first[-1], 1
+        return first[-1], True
 
     def fit(delimiter):
         header = [cell.strip() for cell in next(csv.reader([first], delimiter=delimiter), [])]
         return len(set(header) & set(CSV_COLUMNS)), len(header)
 
-    return max([",", ";", "\t"], key=fit), 0
+    return max([",", ";", "\t"], key=fit), False
 
 
 def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> list[ScoredRun]:
@@ -610,12 +611,15 @@ def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> l
     (with either, a decimal comma: 1,5), Excel's `sep=` line, quoted or padded headers and
     empty rows (`;;;`) at the end.
     """
-    lines = table_text(path).splitlines(keepends=True)
-    delimiter, skip = table_dialect(lines)
-    reader = csv.reader(lines[skip:], delimiter=delimiter)
+    text = table_text(path)
+    delimiter, sep_line = table_dialect(text)
+    source = io.StringIO(text, newline="")  # newline="": the csv module reads the line ends
+    if sep_line:
+        source.readline()
+    reader = csv.reader(source, delimiter=delimiter)
     try:
         header = [cell.strip() for cell in next(reader, [])]
-        rows = [(skip + reader.line_num, row) for row in reader if any(c.strip() for c in row)]
+        rows = [(sep_line + reader.line_num, row) for row in reader if any(map(str.strip, row))]
     except csv.Error as error:
         raise SystemExit(f"error: {path}: cannot read it as a CSV table ({error})") from None
     given = {"env_id": env_id, "algorithm": algorithm}
