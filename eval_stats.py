@@ -96,8 +96,7 @@ class Args:
     include_eval_runs: bool = False
     """also score re-evaluation runs (`...-eval` folders, written by --load-model)"""
     include_unfinished_runs: bool = False
-    """also score runs without eval/episodic_return (killed, partial) from their training
-    returns, marked unfinished in the tables (without --tag only)"""
+    """also score unfinished runs (no eval/episodic_return), from training returns, marked"""
     reps: int = 50_000
     """bootstrap resamples per confidence interval"""
     seed: int = 1
