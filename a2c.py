@@ -9,12 +9,15 @@ Discrete observations are one-hot encoded, Box observations used as float vector
 must be Discrete. Rollouts step `num_envs` environments at once through Gymnasium's vector API.
 """
 
+import errno
 import math
 import os
 import random
 import re
+import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -292,10 +295,11 @@ def evaluate(vector_env, agent, device, episodes: int) -> dict:
     reports none) over `episodes` episodes, and `returns`, the first 10,000 returns, to log;
     1,000 episodes at a time with running sums, as envs.evaluate: memory stays flat."""
     sums, reports_success = np.zeros(4), True  # of returns, squared returns, lengths, successes
-    logged = []
+    logged, progress = [], envs.EvalProgress(vector_env, episodes)  # a line at least every 30 s
     for first in range(0, episodes, 1000):
-        chunk = collect_episodes(vector_env, agent, device, min(1000, episodes - first), None, True)
+        chunk = collect_episodes(progress, agent, device, min(1000, episodes - first), None, True)
         returns, successes = chunk["episode_returns"], chunk["episode_successes"]
+        progress.add_episodes(returns)
         reports_success = reports_success and successes is not None
         successes = successes.sum() if reports_success else 0
         sums += [returns.sum(), (returns**2).sum(), chunk["episode_lengths"].sum(), successes]
@@ -308,6 +312,36 @@ def evaluate(vector_env, agent, device, episodes: int) -> dict:
         "success_rate": success_rate if reports_success else None,
         "returns": np.array(logged),
     }
+
+
+def write_error(path: str, error: OSError, size: int | None = None) -> SystemExit:
+    """The one error line of a write to `path` that failed; for a full disk, the free space
+    and, where `size` is known, the bytes the file needs."""
+    line = f"error: cannot write {path}: {error.strerror or error}"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        needs = f"it needs {size / 1e6:,.3f} MB, " if size else ""
+        line += f" ({needs}{free / 1e6:,.3f} MB free)"
+    return SystemExit(line)
+
+
+def save_whole(path: str, write, size: int | None = None) -> None:
+    """Write a file whole or not at all: `write(file)` fills a temporary file beside `path`,
+    which replaces `path` once complete, so a kill or a full disk midway leaves no part of it.
+    `size`, the bytes it needs, goes in the error line of a full disk."""
+    partial = f"{path}.partial"
+    try:
+        with open(partial, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())  # some file systems report a full disk only here
+        os.replace(partial, path)
+    except BaseException as error:  # a signal too: what is left of the file goes
+        if os.path.exists(partial):
+            os.remove(partial)
+        if isinstance(error, OSError):
+            raise write_error(path, error, size) from None
+        raise
 
 
 if __name__ == "__main__":
@@ -337,8 +371,10 @@ if __name__ == "__main__":
             agent.load_state_dict(state)  # strict: every weight of this network, of its shape
         except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
             detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
-            reason = (
-                detail[1].strip()
+            reason = (  # a zip, as torch.save writes, that ends early; or an empty file
+                "the file is truncated (cut off while it was written?)"
+                if "failed reading zip archive" in str(error) or isinstance(error, EOFError)
+                else detail[1].strip()
                 if isinstance(error, RuntimeError) and len(detail) > 1
                 else f"not a state dict saved with --save-model ({type(error).__name__})"
             )
@@ -379,7 +415,19 @@ if __name__ == "__main__":
             dir=run_dir,
             save_code=True,
         )
-    writer = SummaryWriter(run_dir)
+    # A write that fails in TensorBoard's writer thread (a full disk) is raised again at the
+    # next add or flush, which make it one error line: the thread's traceback would bury it.
+    threading.excepthook = lambda hook: (
+        None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    )
+    event_file = os.path.join(run_dir, "events.out.tfevents.*")
+    try:
+        writer = SummaryWriter(run_dir)
+    except OSError as error:
+        line = write_error(event_file, error)
+        if not args.track:  # W&B writes there too; else it holds only the empty event file
+            shutil.rmtree(run_dir)
+        raise line from None
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -390,13 +438,19 @@ if __name__ == "__main__":
     # break or hang its writer thread).
     scalars = []  # (tag, value, step)
 
-    def write_scalars():
+    def write_scalars(close=False):
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        for scalar in scalars:
-            writer.add_scalar(*scalar)
-        scalars.clear()
-        writer.flush()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for scalar in scalars:
+                writer.add_scalar(*scalar)
+            scalars.clear()
+            writer.flush()  # waits for the writer thread: a write that failed there raises here
+            if close:
+                writer.close()
+        except OSError as error:
+            raise write_error(event_file, error) from None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -481,7 +535,21 @@ if __name__ == "__main__":
                 f"{last:.3f} over the last {len(last_ratios)}"
             )
 
-        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
+        # Evaluation: the greedy policy, exactly where the env has a model (in milliseconds,
+        # so it comes first), then sampled.
+        if ruler:
+            with torch.inference_mode():  # pi(a | s) in every state
+                probs = agent.action_probs(torch.arange(obs_space.n, device=device)).cpu().numpy()
+            expected_return = ruler.expected_return(probs.argmax(axis=1))
+            stochastic = ruler.expected_return(probs)
+            scalars.append(("eval/expected_return", expected_return, global_step))
+            scalars.append(("eval/expected_return_stochastic", stochastic, global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{expected_return:.3f}, sampling policy {stochastic:.3f}, "
+                f"optimum {ruler.optimum:.3f}"
+            )
         evaluation = evaluate(eval_env, agent, device, args.eval_episodes)
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
@@ -490,18 +558,7 @@ if __name__ == "__main__":
             summary["eval_success_rate"] = evaluation["success_rate"]
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
         if ruler:
-            with torch.inference_mode():  # pi(a | s) in every state
-                probs = agent.action_probs(torch.arange(obs_space.n, device=device)).cpu().numpy()
-            summary["eval_expected_return"] = ruler.expected_return(probs.argmax(axis=1))
-            stochastic = ruler.expected_return(probs)
-            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
-            scalars.append(("eval/expected_return_stochastic", stochastic, global_step))
-            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
-            print(
-                f"exact expected return over {ruler.horizon} steps: greedy policy "
-                f"{summary['eval_expected_return']:.3f}, sampling policy {stochastic:.3f}, "
-                f"optimum {ruler.optimum:.3f}"
-            )
+            summary["eval_expected_return"] = expected_return
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
@@ -518,8 +575,11 @@ if __name__ == "__main__":
                 wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
             print(f"{len(paths)} videos in {video_dir}")
         if args.save_model:
-            torch.save(agent.state_dict(), os.path.join(run_dir, "agent.pt"))
-            print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+            model_path, state = os.path.join(run_dir, "agent.pt"), agent.state_dict()
+            size = sum(weight.nbytes for weight in state.values())
+            save_whole(model_path, lambda file: torch.save(state, file), size)
+            print(f"model saved to {model_path}")
+        write_scalars(close=True)  # with the figure and the videos' GIFs
 
     except KeyboardInterrupt:
         write_scalars()
@@ -530,7 +590,6 @@ if __name__ == "__main__":
         raise SystemExit(130) from None
     vector_env.close()
     eval_env.close()
-    writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)

@@ -10,12 +10,15 @@ actions must be Discrete. Where the env exposes its transition model `P`, the gr
 exact expected return is computed beside the optimum.
 """
 
+import errno
 import math
 import os
 import random
 import re
+import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -326,6 +329,36 @@ def visited_states(buffer: ReplayBuffer, num_states: int) -> np.ndarray:
     return np.bincount(buffer.obs[: buffer.size], minlength=num_states) > 0
 
 
+def write_error(path: str, error: OSError, size: int | None = None) -> SystemExit:
+    """The one error line of a write to `path` that failed; for a full disk, the free space
+    and, where `size` is known, the bytes the file needs."""
+    line = f"error: cannot write {path}: {error.strerror or error}"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        needs = f"it needs {size / 1e6:,.3f} MB, " if size else ""
+        line += f" ({needs}{free / 1e6:,.3f} MB free)"
+    return SystemExit(line)
+
+
+def save_whole(path: str, write, size: int | None = None) -> None:
+    """Write a file whole or not at all: `write(file)` fills a temporary file beside `path`,
+    which replaces `path` once complete, so a kill or a full disk midway leaves no part of it.
+    `size`, the bytes it needs, goes in the error line of a full disk."""
+    partial = f"{path}.partial"
+    try:
+        with open(partial, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())  # some file systems report a full disk only here
+        os.replace(partial, path)
+    except BaseException as error:  # a signal too: what is left of the file goes
+        if os.path.exists(partial):
+            os.remove(partial)
+        if isinstance(error, OSError):
+            raise write_error(path, error, size) from None
+        raise
+
+
 if __name__ == "__main__":
     # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
@@ -353,8 +386,10 @@ if __name__ == "__main__":
             q_network.load_state_dict(state)  # strict: every weight of this network, its shape
         except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
             detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
-            reason = (
-                detail[1].strip()
+            reason = (  # a zip, as torch.save writes, that ends early; or an empty file
+                "the file is truncated (cut off while it was written?)"
+                if "failed reading zip archive" in str(error) or isinstance(error, EOFError)
+                else detail[1].strip()
                 if isinstance(error, RuntimeError) and len(detail) > 1
                 else f"not a state dict saved with --save-model ({type(error).__name__})"
             )
@@ -394,7 +429,19 @@ if __name__ == "__main__":
             dir=run_dir,
             save_code=True,
         )
-    writer = SummaryWriter(run_dir)
+    # A write that fails in TensorBoard's writer thread (a full disk) is raised again at the
+    # next add or flush, which make it one error line: the thread's traceback would bury it.
+    threading.excepthook = lambda hook: (
+        None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    )
+    event_file = os.path.join(run_dir, "events.out.tfevents.*")
+    try:
+        writer = SummaryWriter(run_dir)
+    except OSError as error:
+        line = write_error(event_file, error)
+        if not args.track:  # W&B writes there too; else it holds only the empty event file
+            shutil.rmtree(run_dir)
+        raise line from None
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -405,13 +452,19 @@ if __name__ == "__main__":
     # break or hang its writer thread).
     scalars = []  # (tag, value, step)
 
-    def write_scalars():
+    def write_scalars(close=False):
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        for scalar in scalars:
-            writer.add_scalar(*scalar)
-        scalars.clear()
-        writer.flush()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for scalar in scalars:
+                writer.add_scalar(*scalar)
+            scalars.clear()
+            writer.flush()  # waits for the writer thread: a write that failed there raises here
+            if close:
+                writer.close()
+        except OSError as error:
+            raise write_error(event_file, error) from None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -478,7 +531,18 @@ if __name__ == "__main__":
                 write_scalars()
                 started = time.perf_counter()
 
-        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
+        # Evaluation: the greedy policy, exactly where the env has a model (in milliseconds,
+        # so it comes first), then sampled.
+        if isinstance(obs_space, gym.spaces.Discrete):
+            q_table = q_table_of(q_network, obs_space.n, device)
+        if ruler:
+            expected_return = ruler.expected_return(q_table.argmax(axis=1))
+            scalars.append(("eval/expected_return", expected_return, global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{expected_return:.3f}, optimum {ruler.optimum:.3f}"
+            )
         evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
@@ -486,16 +550,8 @@ if __name__ == "__main__":
         if evaluation["success_rate"] is not None:
             summary["eval_success_rate"] = evaluation["success_rate"]
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
-        if isinstance(obs_space, gym.spaces.Discrete):
-            q_table = q_table_of(q_network, obs_space.n, device)
         if ruler:
-            summary["eval_expected_return"] = ruler.expected_return(q_table.argmax(axis=1))
-            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
-            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
-            print(
-                f"exact expected return over {ruler.horizon} steps: greedy policy "
-                f"{summary['eval_expected_return']:.3f}, optimum {ruler.optimum:.3f}"
-            )
+            summary["eval_expected_return"] = expected_return
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
@@ -510,8 +566,11 @@ if __name__ == "__main__":
             print("greedy policy (?: never visited):")
             print(envs.policy_text(grid, q_table.argmax(axis=1), visited))
             figure = envs.value_heatmap(grid, q_table.max(axis=1), q_table.argmax(axis=1), visited)
-            figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
+            heatmap_path = os.path.join(run_dir, "value_heatmap.png")
+            save_whole(heatmap_path, lambda file: figure.savefig(file, format="png", dpi=100))
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})  # as there
             writer.add_figure("eval/value_heatmap", figure, global_step)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
         if args.capture_video:
             video_dir = os.path.join(run_dir, "videos")
             paths = envs.record_episodes(
@@ -521,8 +580,11 @@ if __name__ == "__main__":
                 wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
             print(f"{len(paths)} videos in {video_dir}")
         if args.save_model:
-            torch.save(q_network.state_dict(), os.path.join(run_dir, "q_network.pt"))
-            print(f"model saved to {os.path.join(run_dir, 'q_network.pt')}")
+            model_path, state = os.path.join(run_dir, "q_network.pt"), q_network.state_dict()
+            size = sum(weight.nbytes for weight in state.values())
+            save_whole(model_path, lambda file: torch.save(state, file), size)
+            print(f"model saved to {model_path}")
+        write_scalars(close=True)  # with the figure and the videos' GIFs
 
     except KeyboardInterrupt:
         write_scalars()
@@ -533,7 +595,6 @@ if __name__ == "__main__":
         raise SystemExit(130) from None
     env.close()
     eval_env.close()
-    writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)

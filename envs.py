@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import bisect
 import io
+import math
 import os
+import shutil
+import signal
 import sys
+import time
 import warnings
 from typing import Any, get_args
 
@@ -36,6 +40,9 @@ MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
 # a horizontal one up or down.
 DEFLECTIONS = ((2, 3), (2, 3), (0, 1), (0, 1))
 ARROWS = "^v<>"
+# An evaluation, like training, prints its progress at least this often: a greedy policy that
+# walks into a wall for a 10^8-step episode cap is not silent for hours.
+PROGRESS_SECONDS = 30.0
 
 
 class WindyGrid(gym.Env):
@@ -304,9 +311,11 @@ def make(env_id: str, num_envs=None, observations=spaces.Space, actions=spaces.S
     except gym.error.Error as error:
         raise SystemExit(f"error: cannot make environment {env_id!r}: {error}") from None
     except ModuleNotFoundError as error:  # an optional dependency of that env (jax, box2d, ...)
+        # Gymnasium raises the import error of "module:Env-v0" again, without the module's name
+        name = error.name or getattr(error.__cause__, "name", None)
         raise SystemExit(
             f"error: cannot make environment {env_id!r}: it needs the Python package "
-            f"{error.name!r}, which is not installed"
+            f"{name!r}, which is not installed"
         ) from None
     for warning in caught:
         warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
@@ -383,7 +392,7 @@ def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
     no `is_success`) and `returns`, the first 10,000 returns, to log. Running sums, not lists
     of every episode: memory stays flat however many episodes."""
     total, total_sq, total_length, successes, reports_success = 0.0, 0.0, 0, 0, True
-    returns = []
+    returns, last_print = [], time.perf_counter()
     for episode in range(episodes):
         obs, info = env.reset(seed=seed if episode == 0 else None)
         episode_return, done = 0.0, False
@@ -391,6 +400,9 @@ def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
             obs, reward, terminated, truncated, info = env.step(act(obs))
             episode_return, total_length = episode_return + float(reward), total_length + 1
             done = terminated or truncated
+            if time.perf_counter() - last_print >= PROGRESS_SECONDS:
+                print_eval_progress(episode, episodes, total_length, total)
+                last_print = time.perf_counter()
         total, total_sq = total + episode_return, total_sq + episode_return**2
         reports_success = reports_success and "is_success" in info
         successes += bool(info.get("is_success"))
@@ -404,6 +416,40 @@ def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
         "success_rate": successes / episodes if reports_success else None,
         "returns": np.array(returns),
     }
+
+
+def print_eval_progress(episode: int, episodes: int, steps: int, total_return: float) -> None:
+    """An evaluation's progress line, in the format of training's: `episode` episodes of
+    `episodes` done in `steps` steps, their returns summing to `total_return`."""
+    mean_return = total_return / episode if episode else math.nan
+    print(
+        f"[eval {100 * episode / episodes:3.0f}%] episode={episode}/{episodes} steps={steps} "
+        f"mean_return={mean_return:.2f}",
+        flush=True,
+    )
+
+
+class EvalProgress(gym.vector.VectorWrapper):
+    """A vector env that prints an evaluation's progress (`print_eval_progress`) at least every
+    PROGRESS_SECONDS, between its steps, so that a script's loop over steps needs no change:
+    the evaluation adds each finished chunk's `episodes` and `total_return`. `steps` counts
+    every sub-env's steps."""
+
+    def __init__(self, env: VectorEnv, episodes: int):
+        super().__init__(env)
+        self.episodes, self.episode, self.steps, self.total_return = episodes, 0, 0, 0.0
+        self.last_print = time.perf_counter()
+
+    def add_episodes(self, returns: np.ndarray) -> None:
+        self.episode += len(returns)
+        self.total_return += float(returns.sum())
+
+    def step(self, actions):
+        self.steps += self.num_envs
+        if time.perf_counter() - self.last_print >= PROGRESS_SECONDS:
+            print_eval_progress(self.episode, self.episodes, self.steps, self.total_return)
+            self.last_print = time.perf_counter()
+        return self.env.step(actions)
 
 
 def check_can_record(env: gym.Env) -> None:
@@ -435,16 +481,26 @@ def record_episodes(env: gym.Env, act, video_dir: str, episodes: int, seed: int,
         env, video_dir, episode_trigger=lambda _: True, name_prefix="greedy", disable_logger=True
     )
     paths = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(act(obs))
-            done = terminated or truncated
-        if writer is not None:  # the frames stay in the wrapper until the next reset saves them
-            add_gif(writer, "eval/video", env.recorded_frames, episode, env.frames_per_sec)
-        paths.append(os.path.join(video_dir, f"greedy-episode-{episode}.mp4"))
-    env.close()
+    try:
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed if episode == 0 else None)  # saves the last episode's
+            done = False
+            while not done:
+                obs, _, terminated, truncated, _ = env.step(act(obs))
+                done = terminated or truncated
+            if writer is not None:  # the frames stay in the wrapper until the next reset saves them
+                add_gif(writer, "eval/video", env.recorded_frames, episode, env.frames_per_sec)
+            paths.append(os.path.join(video_dir, f"greedy-episode-{episode}.mp4"))
+        env.close()
+    except OSError as error:  # moviepy's has no errno, but all of ffmpeg's log (a full disk, say)
+        env.recorded_frames = []  # or the wrapper warns at exit that it could not save them
+        failed = paths[-1] if paths else video_dir
+        if paths and os.path.exists(failed):
+            os.remove(failed)  # a part of a video
+        full = "No space left on device" in str(error)
+        reason = "No space left on device" if full else str(error).strip().partition("\n")[0]
+        free = f" ({shutil.disk_usage(video_dir).free / 1e6:,.3f} MB free)" if full else ""
+        raise SystemExit(f"error: cannot write {failed}: {reason}{free}") from None
     return paths
 
 
@@ -463,7 +519,13 @@ def add_gif(writer, tag: str, frames: list[np.ndarray], step: int, fps: float) -
     image = Summary.Image(
         height=height, width=width, colorspace=3, encoded_image_string=gif.getvalue()
     )
-    writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+    # held as the scripts' write_scalars holds them: a signal inside TensorBoard's queue can
+    # break or hang its writer thread
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 if "WindyGrid-v0" not in gym.registry:

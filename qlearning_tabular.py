@@ -7,12 +7,15 @@ past a terminal state. Epsilon decays exponentially with the run's progress from
 transition model `P`, the greedy policy's exact expected return is computed beside the optimum.
 """
 
+import errno
 import math
 import os
 import random
 import re
+import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -122,10 +125,14 @@ def load_q_table(path: str, num_states: int, num_actions: int) -> np.ndarray:
     """Load a Q table saved by `--save-model`; any other file is one error line."""
     try:
         table = np.load(path)  # allow_pickle stays off: unpickling could run arbitrary code
-    except (OSError, ValueError, EOFError):
-        raise SystemExit(
-            f"error: cannot load {path}: not a .npy file saved with --save-model"
-        ) from None
+    except (OSError, ValueError, EOFError) as error:
+        truncated = isinstance(error, EOFError) or "EOF" in str(error) or "fully" in str(error)
+        problem = (  # NumPy's "EOF: reading array header", "(file seems not fully written?)"
+            "the file is truncated (cut off while it was written?)"
+            if truncated
+            else "not a .npy file saved with --save-model"
+        )
+        raise SystemExit(f"error: cannot load {path}: {problem}") from None
     if not isinstance(table, np.ndarray):  # np.load opens any zip (an .npz, a torch .pt) too
         table.close()
         problem = "an archive, not a .npy Q table"
@@ -207,6 +214,36 @@ def visited_states(q_table: np.ndarray) -> np.ndarray:
     return (q_table != 0).any(axis=1)
 
 
+def write_error(path: str, error: OSError, size: int | None = None) -> SystemExit:
+    """The one error line of a write to `path` that failed; for a full disk, the free space
+    and, where `size` is known, the bytes the file needs."""
+    line = f"error: cannot write {path}: {error.strerror or error}"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        needs = f"it needs {size / 1e6:,.3f} MB, " if size else ""
+        line += f" ({needs}{free / 1e6:,.3f} MB free)"
+    return SystemExit(line)
+
+
+def save_whole(path: str, write, size: int | None = None) -> None:
+    """Write a file whole or not at all: `write(file)` fills a temporary file beside `path`,
+    which replaces `path` once complete, so a kill or a full disk midway leaves no part of it.
+    `size`, the bytes it needs, goes in the error line of a full disk."""
+    partial = f"{path}.partial"
+    try:
+        with open(partial, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())  # some file systems report a full disk only here
+        os.replace(partial, path)
+    except BaseException as error:  # a signal too: what is left of the file goes
+        if os.path.exists(partial):
+            os.remove(partial)
+        if isinstance(error, OSError):
+            raise write_error(path, error, size) from None
+        raise
+
+
 if __name__ == "__main__":
     # Setup: flags, environments, seeds, the run folder and its logs.
     args = tyro.cli(Args)
@@ -258,7 +295,19 @@ if __name__ == "__main__":
             dir=run_dir,
             save_code=True,
         )
-    writer = SummaryWriter(run_dir)
+    # A write that fails in TensorBoard's writer thread (a full disk) is raised again at the
+    # next add or flush, which make it one error line: the thread's traceback would bury it.
+    threading.excepthook = lambda hook: (
+        None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    )
+    event_file = os.path.join(run_dir, "events.out.tfevents.*")
+    try:
+        writer = SummaryWriter(run_dir)
+    except OSError as error:
+        line = write_error(event_file, error)
+        if not args.track:  # W&B writes there too; else it holds only the empty event file
+            shutil.rmtree(run_dir)
+        raise line from None
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -269,13 +318,19 @@ if __name__ == "__main__":
     # break or hang its writer thread).
     scalars = []  # (tag, value, step)
 
-    def write_scalars():
+    def write_scalars(close=False):
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        for scalar in scalars:
-            writer.add_scalar(*scalar)
-        scalars.clear()
-        writer.flush()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for scalar in scalars:
+                writer.add_scalar(*scalar)
+            scalars.clear()
+            writer.flush()  # waits for the writer thread: a write that failed there raises here
+            if close:
+                writer.close()
+        except OSError as error:
+            raise write_error(event_file, error) from None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -341,8 +396,17 @@ if __name__ == "__main__":
                 f"last {len(abs_td_errors)} updates {np.mean(abs_td_errors):.3f}"
             )
 
-        # Evaluation: the greedy policy, sampled and, where the env has a model, exactly.
+        # Evaluation: the greedy policy, exactly where the env has a model (in milliseconds,
+        # so it comes first), then sampled.
         q_table = np.array(q_table)
+        if ruler:
+            expected_return = ruler.expected_return(q_table.argmax(axis=1))
+            scalars.append(("eval/expected_return", expected_return, global_step))
+            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
+            print(
+                f"exact expected return over {ruler.horizon} steps: greedy policy "
+                f"{expected_return:.3f}, optimum {ruler.optimum:.3f}"
+            )
         evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
@@ -351,13 +415,7 @@ if __name__ == "__main__":
             summary["eval_success_rate"] = evaluation["success_rate"]
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
         if ruler:
-            summary["eval_expected_return"] = ruler.expected_return(q_table.argmax(axis=1))
-            scalars.append(("eval/expected_return", summary["eval_expected_return"], global_step))
-            scalars.append(("eval/optimal_return", ruler.optimum, global_step))
-            print(
-                f"exact expected return over {ruler.horizon} steps: greedy policy "
-                f"{summary['eval_expected_return']:.3f}, optimum {ruler.optimum:.3f}"
-            )
+            summary["eval_expected_return"] = expected_return
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
@@ -371,8 +429,11 @@ if __name__ == "__main__":
             print("greedy policy (?: never visited):")
             print(envs.policy_text(grid, q_table.argmax(axis=1), visited))
             figure = envs.value_heatmap(grid, q_table.max(axis=1), q_table.argmax(axis=1), visited)
-            figure.savefig(os.path.join(run_dir, "value_heatmap.png"), dpi=100)
+            heatmap_path = os.path.join(run_dir, "value_heatmap.png")
+            save_whole(heatmap_path, lambda file: figure.savefig(file, format="png", dpi=100))
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})  # as there
             writer.add_figure("eval/value_heatmap", figure, global_step)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
         if args.capture_video:
             video_dir = os.path.join(run_dir, "videos")
             paths = envs.record_episodes(
@@ -382,8 +443,10 @@ if __name__ == "__main__":
                 wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
             print(f"{len(paths)} videos in {video_dir}")
         if args.save_model:
-            np.save(os.path.join(run_dir, "q_table.npy"), q_table)
-            print(f"model saved to {os.path.join(run_dir, 'q_table.npy')}")
+            model_path = os.path.join(run_dir, "q_table.npy")
+            save_whole(model_path, lambda file: np.save(file, q_table), q_table.nbytes)
+            print(f"model saved to {model_path}")
+        write_scalars(close=True)  # with the figure and the videos' GIFs
 
     except KeyboardInterrupt:
         write_scalars()
@@ -394,7 +457,6 @@ if __name__ == "__main__":
         raise SystemExit(130) from None
     env.close()
     eval_env.close()
-    writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)

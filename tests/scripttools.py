@@ -1,5 +1,6 @@
 """Helpers for tests that run a script the way a user does: in a subprocess."""
 
+import errno
 import io
 import os
 import runpy
@@ -147,3 +148,32 @@ def wandb_history(offline_run: str) -> dict[str, list[float]]:
             key = item.key or "/".join(item.nested_key)
             history.setdefault(key, []).append(json.loads(item.value_json))
     return history
+
+
+def fill_disk_after(monkeypatch, free: int) -> None:
+    """Make the disk full once `free` more bytes are written, as a small tmpfs does:
+    TensorBoard's event-file writes (in its writer thread) are cut where the space ends and
+    fail with ENOSPC, and so do the scripts' saves (at their fsync, as on NFS)."""
+    from tensorboard.compat.tensorflow_stub.io import gfile
+
+    write_events, fsync = gfile.LocalFileSystem._write, os.fsync
+    left = [free]
+
+    def use(size: int) -> int:
+        room = min(size, left[0])
+        left[0] -= room
+        return room
+
+    def events(self, filename, file_content, mode):
+        room = use(len(file_content))
+        write_events(self, filename, file_content[:room], mode)
+        if room < len(file_content):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def sync(fd):
+        if use(size := os.fstat(fd).st_size) < size:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        fsync(fd)
+
+    monkeypatch.setattr(gfile.LocalFileSystem, "_write", events)
+    monkeypatch.setattr(os, "fsync", sync)

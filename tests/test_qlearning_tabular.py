@@ -1,16 +1,24 @@
 """Tabular Q-learning: the update, the schedule, exact evaluation, and the script end to end."""
 
+import errno
 import importlib.util
 import os
+import re
 import signal
 
 import numpy as np
 import pytest
 import torch
 import tyro
-from scripttools import assert_user_error, interrupt_script, read_scalars, run_in_process
+from scripttools import (
+    assert_user_error,
+    fill_disk_after,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+)
 
-import envs  # noqa: F401  (registers WindyGrid-v0)
+import envs
 from qlearning_tabular import (
     Args,
     budget_spent,
@@ -284,3 +292,66 @@ def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     assert str(run_dir) in line
     returns = read_scalars(run_dir)["charts/episodic_return"]
     assert len(returns) >= 5_000  # all the episodes of the first tenth of the run, and more
+
+
+def test_a_kill_while_the_table_is_saved_leaves_no_part_of_it(tmp_path, monkeypatch):
+    def killed_saving(file, table):  # SIGTERM inside np.save, deterministically
+        assert file.name.endswith("q_table.npy.partial"), "written beside it, then renamed"
+        file.write(b"\x93NUMPY\x01\x00")  # a part of the file
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "save", killed_saving)
+    flags = ["--total-episodes", "50", "--save-model", "--runs-dir", str(tmp_path)]
+    result = run_in_process("qlearning_tabular.py", *flags, check=False)
+    assert result.returncode == 130 and "interrupted at global_step=" in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert not [name for name in os.listdir(run_dir) if name.startswith("q_table")]
+    assert read_scalars(run_dir)["eval/episodic_return"]  # the logs are kept
+
+
+def test_a_truncated_table_is_named_as_such(tmp_path):
+    table = tmp_path / "q_table.npy"
+    np.save(table, np.ones((100, 4)))
+    table.write_bytes(table.read_bytes()[:-100])
+    result = run_in_process("qlearning_tabular.py", "--load-model", str(table), check=False)
+    assert_user_error(result, f"cannot load {table}: the file is truncated")
+
+
+def test_a_full_disk_is_one_line_and_what_was_written_stays_readable(tmp_path, monkeypatch):
+    flags = ["--total-episodes", "300", "--save-model", "--runs-dir", str(tmp_path)]
+    first = run_in_process("qlearning_tabular.py", *flags)
+    fill_disk_after(monkeypatch, 20_000)  # the event file fills it before the end
+    result = run_in_process("qlearning_tabular.py", *flags, check=False)
+    assert_user_error(result, "cannot write", "events.out.tfevents", "No space left", "MB free")
+    (run_dir,) = set(tmp_path.iterdir()) - {tmp_path / os.path.basename(first.summary["run_dir"])}
+    assert read_scalars(first.summary["run_dir"])["eval/episodic_return"]
+    assert read_scalars(run_dir)["charts/episodic_return"]  # up to where the disk filled
+    monkeypatch.undo()
+
+    def full(fd):  # the logs fit, the table does not
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    # FrozenLake: no heatmap is saved before the table; 16 x 4 values, 512 bytes
+    result = run_in_process(
+        "qlearning_tabular.py", *flags, "--env-id", "FrozenLake-v1", check=False
+    )
+    assert_user_error(result, "q_table.npy: No space left on device (it needs 0.001 MB, ")
+    assert not list(tmp_path.glob("FrozenLake*/q_table.npy*"))
+
+
+def test_the_exact_value_comes_first_and_a_long_evaluation_prints_its_progress(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setattr(envs, "PROGRESS_SECONDS", 0.0)  # a line at every step, none waited for
+    result = run_in_process(
+        "qlearning_tabular.py", "--env-id", "CliffWalking-v1", "--max-episode-steps", "50",
+        "--total-episodes", "20", "--eval-episodes", "3", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    lines = result.stdout.splitlines()
+    progress = [i for i, line in enumerate(lines) if line.startswith("[eval ")]
+    (exact,) = [i for i, line in enumerate(lines) if line.startswith("exact expected return")]
+    assert exact < progress[0] and len(progress) >= 3
+    assert re.fullmatch(
+        r"\[eval +\d+%\] episode=\d/3 steps=\d+ mean_return=\S+", lines[progress[-1]]
+    )
