@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 import time
+import zipfile
 from collections import deque
 from dataclasses import dataclass
 from importlib.util import find_spec
@@ -386,9 +387,11 @@ if __name__ == "__main__":
             q_network.load_state_dict(state)  # strict: every weight of this network, its shape
         except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
             detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
-            reason = (  # a zip, as torch.save writes, that ends early; or an empty file
+            with open(args.load_model, "rb") as file:  # a zip, as torch.save writes, cut short
+                cut = file.read(4) == b"PK\x03\x04" and not zipfile.is_zipfile(file)  # of its end
+            reason = (
                 "the file is truncated (cut off while it was written?)"
-                if "failed reading zip archive" in str(error) or isinstance(error, EOFError)
+                if cut or isinstance(error, EOFError)  # EOFError: an empty file
                 else detail[1].strip()
                 if isinstance(error, RuntimeError) and len(detail) > 1
                 else f"not a state dict saved with --save-model ({type(error).__name__})"

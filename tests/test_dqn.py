@@ -1,5 +1,6 @@
 """DQN: the TD target, the replay buffer, the schedule, the target network, the script."""
 
+import errno
 import os
 import signal
 
@@ -332,3 +333,39 @@ def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     scalars = read_scalars(run_dir)
     assert scalars["charts/episodic_return"][-1][0] >= 10_000  # past the first tenth
     assert "eval/episodic_return" not in scalars  # it stopped before the evaluation
+
+
+def test_a_kill_while_saving_leaves_no_part_and_a_truncated_file_is_named(tmp_path, monkeypatch):
+    def killed_saving(state, file):  # SIGTERM inside torch.save, deterministically
+        assert file.name.endswith("q_network.pt.partial"), "written beside it, then renamed"
+        file.write(b"PK\x03\x04")  # a part of the file
+        raise KeyboardInterrupt
+
+    save = torch.save
+    monkeypatch.setattr(torch, "save", killed_saving)
+    flags = ["--env-id", "FrozenLake-v1", "--total-timesteps", "300", "--learning-starts", "100",
+             "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path)]  # fmt: skip
+    result = run_in_process("dqn.py", *flags, check=False)
+    assert result.returncode == 130 and "interrupted at global_step=300" in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert not [name for name in os.listdir(run_dir) if name.startswith("q_network")]
+    model = tmp_path / "q_network.pt"
+    save(QNetwork(gym.spaces.Discrete(16), 4, (8,)).state_dict(), model)
+    model.write_bytes(model.read_bytes()[:-30])  # cut off before its end
+    result = run_in_process("dqn.py", *flags[:2], "--load-model", str(model), check=False)
+    assert_user_error(result, f"cannot load {model}: the file is truncated")
+
+
+def test_a_full_disk_at_the_save_is_one_line_and_no_part_of_a_file(tmp_path, monkeypatch):
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    result = run_in_process(
+        "dqn.py", "--env-id", "FrozenLake-v1", "--total-timesteps", "300", "--learning-starts",
+        "100", "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path), check=False,
+    )  # fmt: skip
+    assert_user_error(result, "q_network.pt: No space left on device (it needs 0.0", "MB free)")
+    (run_dir,) = tmp_path.iterdir()
+    assert not [name for name in os.listdir(run_dir) if name.startswith("q_network")]
+    assert read_scalars(run_dir)["eval/episodic_return"]  # the logs are kept

@@ -399,3 +399,43 @@ def test_running_envs_py_shows_the_grid_and_its_exact_values():
     )
     assert "S . . ." in result.stdout and "# # # #" in result.stdout
     assert "optimum 80.21" in result.stdout and "uniform random policy -94.58" in result.stdout
+
+
+def test_make_names_the_module_of_an_id_that_cannot_be_imported():
+    # Gymnasium raises "module:Env-v0"'s import error again, without the module's name
+    for num_envs in (None, 2):
+        with pytest.raises(SystemExit, match="needs the Python package 'nomod', which is not"):
+            envs.make("nomod:Foo-v0", num_envs)
+
+
+def test_evaluations_print_their_progress_in_one_format(monkeypatch, capsys):
+    monkeypatch.setattr(envs, "PROGRESS_SECONDS", 0.0)  # a line at every step, none waited for
+    env = calm_env(max_episode_steps=3)
+    result = envs.evaluate(env, lambda obs: UP, 2, seed=0)  # into the wall: -1 a step
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "[eval   0%] episode=0/2 steps=1 mean_return=nan"
+    assert lines[-1] == "[eval  50%] episode=1/2 steps=6 mean_return=-3.00"
+    assert result["mean_return"] == -3.0
+    vector_env = envs.EvalProgress(envs.make("WindyGrid-v0", num_envs=3), episodes=5)
+    vector_env.reset(seed=0)
+    vector_env.add_episodes(np.array([1.0, 3.0]))
+    vector_env.step(np.zeros(3, dtype=int))
+    assert capsys.readouterr().out == "[eval  40%] episode=2/5 steps=3 mean_return=2.00\n"
+
+
+def test_a_video_that_cannot_be_written_is_one_line_and_no_part_of_a_file(tmp_path, monkeypatch):
+    from moviepy.video.io.ImageSequenceClip import ImageSequenceClip
+
+    def full_disk(clip, path, **kwargs):  # moviepy's error: ffmpeg's log, no errno
+        open(path, "wb").close()
+        raise OSError("[out#0/mp4] Could not write header: No space left on device\n\nThe video")
+
+    monkeypatch.setattr(ImageSequenceClip, "write_videofile", full_disk)
+    env = envs.make("WindyGrid-v0", render_mode="rgb_array")
+    with pytest.raises(SystemExit) as stop:
+        envs.record_episodes(env, lambda obs: DOWN, str(tmp_path / "videos"), 2, seed=0)
+    video = tmp_path / "videos" / "greedy-episode-0.mp4"
+    assert str(stop.value.code).startswith(
+        f"error: cannot write {video}: No space left on device ("
+    )
+    assert not list((tmp_path / "videos").iterdir())

@@ -1,7 +1,9 @@
 """REINFORCE and A2C: the pieces they share, what sets them apart, and both scripts end to end."""
 
+import errno
 import importlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -12,7 +14,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import ROOT, assert_user_error, interrupt_script, read_scalars, run_in_process
+from scripttools import (
+    ROOT,
+    assert_user_error,
+    fill_disk_after,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+)
 
 import a2c
 import envs
@@ -543,3 +552,65 @@ def test_a_step_budget_alone_ends_the_run(tmp_path):
     assert 3000 <= result.summary["env_steps"] < 3000 + 10 * 200
     progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
     assert progress[-1].startswith("[100%] episode=") and "entropy=" in progress[-1]
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_a_kill_while_saving_leaves_no_part_and_a_truncated_file_is_named(
+    name, tmp_path, monkeypatch
+):
+    def killed_saving(state, file):  # SIGTERM inside torch.save, deterministically
+        assert file.name.endswith("agent.pt.partial"), "written beside it, then renamed"
+        file.write(b"PK\x03\x04")  # a part of the file
+        raise KeyboardInterrupt
+
+    save = torch.save
+    monkeypatch.setattr(torch, "save", killed_saving)
+    flags = ["--total-episodes", "20", "--eval-episodes", "2", "--runs-dir", str(tmp_path)]
+    result = run_in_process(f"{name}.py", *flags, "--save-model", check=False)
+    assert result.returncode == 130 and "interrupted at global_step=" in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert not [file for file in os.listdir(run_dir) if file.startswith("agent")]
+    model = tmp_path / "agent.pt"
+    save(importlib.import_module(name).Agent(gym.spaces.Discrete(100), 4, 8).state_dict(), model)
+    model.write_bytes(model.read_bytes()[:-30])  # cut off before its end
+    result = run_in_process(f"{name}.py", "--load-model", str(model), check=False)
+    assert_user_error(result, f"cannot load {model}: the file is truncated")
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_a_full_disk_is_one_line_and_what_was_written_stays_readable(name, tmp_path, monkeypatch):
+    flags = ["--total-episodes", "600", "--eval-episodes", "2", "--runs-dir", str(tmp_path)]
+    first = run_in_process(f"{name}.py", *flags)
+    fill_disk_after(monkeypatch, 20_000)  # the second run's event file fills it
+    result = run_in_process(f"{name}.py", *flags, "--seed", "2", check=False)
+    assert_user_error(result, "cannot write", "events.out.tfevents", "No space left", "MB free")
+    (run_dir,) = tmp_path.glob(f"*__{name}__2__*")
+    assert read_scalars(first.summary["run_dir"])["eval/episodic_return"]
+    assert read_scalars(run_dir)["charts/episodic_return"]  # up to where the disk filled
+    fill_disk_after(monkeypatch, 0)  # the run folder can be made, nothing written in it
+    result = run_in_process(f"{name}.py", *flags, "--seed", "3", check=False)
+    assert_user_error(result, "cannot write", "events.out.tfevents", "No space left")
+    assert not list(tmp_path.glob(f"*__{name}__3__*"))  # it would hold an empty event file only
+    monkeypatch.undo()
+
+    def full(fd):  # the logs fit, the model does not
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    result = run_in_process(f"{name}.py", *flags, "--seed", "4", "--save-model", check=False)
+    assert_user_error(result, "agent.pt: No space left on device (it needs 0.0", "MB free)")
+    (run_dir,) = tmp_path.glob(f"*__{name}__4__*")
+    assert not [file for file in os.listdir(run_dir) if file.startswith("agent")]
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+def test_the_exact_value_comes_first_and_a_long_evaluation_prints_its_progress(
+    name, tmp_path, monkeypatch
+):
+    monkeypatch.setattr(envs, "PROGRESS_SECONDS", 0.0)  # a line at every step, none waited for
+    flags = ["--total-episodes", "20", "--eval-episodes", "3", "--runs-dir", str(tmp_path)]
+    lines = run_in_process(f"{name}.py", *flags).stdout.splitlines()
+    progress = [i for i, line in enumerate(lines) if line.startswith("[eval ")]
+    (exact,) = [i for i, line in enumerate(lines) if line.startswith("exact expected return")]
+    assert exact < progress[0] and len(progress) >= 3
+    assert re.fullmatch(r"\[eval +\d+%\] episode=\d/3 steps=\d+ mean_return=\S+", lines[-3])

@@ -18,6 +18,7 @@ from scripttools import (
 )
 
 import a2c
+import envs
 import ppo
 
 
@@ -254,9 +255,12 @@ def test_runs_on_a_box_observation_env_with_a_step_budget(tmp_path):
 
 
 def test_bad_input_is_one_clear_line(tmp_path):
-    other = tmp_path / "a2c_agent.pt"
+    other, truncated = tmp_path / "a2c_agent.pt", tmp_path / "truncated.pt"
     torch.save(a2c.Agent(gym.spaces.Discrete(100), 4, 128).state_dict(), other)
+    truncated.write_bytes(other.read_bytes()[: other.stat().st_size // 2])
     cases = [
+        (["--env-id", "nomod:Foo-v0"], ["needs the Python package 'nomod'"]),
+        (["--load-model", str(truncated)], ["the file is truncated (cut off while it was"]),
         (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
         (["--num-envs", "0"], ["--num-envs"]),
         (["--update-epochs", "0", "--num-minibatches", "0"],
@@ -324,3 +328,25 @@ def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
     assert line.startswith("interrupted at global_step=") and f"{run_dir} keeps the logs" in line
     scalars = read_scalars(run_dir)
     assert len(scalars["charts/episodic_return"]) >= 2000 and scalars["losses/approx_kl"]
+
+
+def test_a_long_evaluation_prints_its_progress_and_a_kill_while_saving_leaves_no_part(
+    tmp_path, monkeypatch
+):
+    def killed_saving(state, file):  # SIGTERM inside torch.save, deterministically
+        assert file.name.endswith("agent.pt.partial"), "written beside it, then renamed"
+        file.write(b"PK\x03\x04")  # a part of the file
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", killed_saving)
+    monkeypatch.setattr(envs, "PROGRESS_SECONDS", 0.0)  # a line at every step, none waited for
+    flags = ["--total-episodes", "20", "--eval-episodes", "3", "--save-model"]
+    result = run_in_process("ppo.py", *flags, "--runs-dir", str(tmp_path), check=False)
+    lines = result.stdout.splitlines()
+    progress = [i for i, line in enumerate(lines) if line.startswith("[eval ")]
+    (exact,) = [i for i, line in enumerate(lines) if line.startswith("exact expected return")]
+    # the 3 episodes run side by side, in one chunk: the steps tell the evaluation goes on
+    assert exact < progress[0] and lines[progress[-1]].startswith("[eval   0%] episode=0/3 steps=")
+    assert result.returncode == 130 and "interrupted at global_step=" in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert not [file for file in os.listdir(run_dir) if file.startswith("agent")]

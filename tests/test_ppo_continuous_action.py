@@ -1,7 +1,10 @@
 """PPO for continuous actions: the Gaussian, the normalisers, save and load, the script."""
 
+import errno
 import math
 import os
+import pickle
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -138,3 +141,21 @@ def test_bad_input_is_one_clear_line(tmp_path):
                                 check=False)  # fmt: skip
         assert_user_error(result, *fragments)
     assert not runs.exists()
+
+
+def test_a_dataset_on_a_full_disk_is_one_line_saying_what_it_needs(tmp_path, monkeypatch):
+    def full_disk(data, file, protocol):  # what pickle.dump met on a 2 MB tmpfs
+        file.write(b"\x80\x05" + b"\0" * 1000)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(pickle, "dump", full_disk)
+    path = tmp_path / "data.pkl"
+    result = run_in_process(
+        "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "1000",
+        "--num-steps", "400", "--eval-episodes", "2", "--save-dataset", str(path),
+        "--runs-dir", str(tmp_path / "runs"), check=False,
+    )  # fmt: skip
+    assert_user_error(result, f"cannot write {path}: No space left on device (it needs 0.")
+    # about 34 bytes a step (float32 observation, action, next observation, reward; 2 flags)
+    assert re.search(r"it needs 0\.\d+ MB, [\d,]+\.\d+ MB free\)$", result.stderr.strip())
+    assert not list(tmp_path.glob("data.pkl*"))
