@@ -456,18 +456,16 @@ if __name__ == "__main__":
     scalars = []  # (tag, value, step)
 
     def write_scalars(close=False):
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        try:
-            for scalar in scalars:
-                writer.add_scalar(*scalar)
-            scalars.clear()
-            writer.flush()  # waits for the writer thread: a write that failed there raises here
-            if close:
-                writer.close()
-        except OSError as error:
-            raise write_error(event_file, error) from None
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        with envs.signals_held():
+            try:
+                for scalar in scalars:
+                    writer.add_scalar(*scalar)
+                scalars.clear()
+                writer.flush()  # waits for the writer thread: a write that failed there raises
+                if close:
+                    writer.close()
+            except OSError as error:
+                raise write_error(event_file, error) from None
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -571,9 +569,8 @@ if __name__ == "__main__":
             figure = envs.value_heatmap(grid, q_table.max(axis=1), q_table.argmax(axis=1), visited)
             heatmap_path = os.path.join(run_dir, "value_heatmap.png")
             save_whole(heatmap_path, lambda file: figure.savefig(file, format="png", dpi=100))
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})  # as there
-            writer.add_figure("eval/value_heatmap", figure, global_step)
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+            with envs.signals_held():
+                writer.add_figure("eval/value_heatmap", figure, global_step)
         if args.capture_video:
             video_dir = os.path.join(run_dir, "videos")
             paths = envs.record_episodes(
@@ -596,6 +593,9 @@ if __name__ == "__main__":
             file=sys.stderr,
         )
         raise SystemExit(130) from None
+    # The run is done, its files are whole and closed: a signal now only ends the process.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     env.close()
     eval_env.close()
     if args.track:

@@ -18,6 +18,7 @@ transition model `P`, beside the optimum), `evaluate` (sampled episodes of a pol
 from __future__ import annotations
 
 import bisect
+import contextlib
 import io
 import math
 import os
@@ -519,13 +520,28 @@ def add_gif(writer, tag: str, frames: list[np.ndarray], step: int, fps: float) -
     image = Summary.Image(
         height=height, width=width, colorspace=3, encoded_image_string=gif.getvalue()
     )
-    # held as the scripts' write_scalars holds them: a signal inside TensorBoard's queue can
-    # break or hang its writer thread
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
+    with signals_held():
         writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM that come inside the block wait for its end, then act as they would
+    have: raised inside TensorBoard's queue, they can break or hang its writer thread. (Blocked
+    with pthread_sigmask, they would not wait: from torch's import on another thread is there
+    to take them, and Python raises them in the main thread all the same.)"""
+    caught = []
+    handlers = {
+        sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+        for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if caught:
+        signal.raise_signal(caught[0])  # to the handler it was meant for
 
 
 if "WindyGrid-v0" not in gym.registry:
