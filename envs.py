@@ -493,6 +493,12 @@ def record_episodes(env: gym.Env, act, video_dir: str, episodes: int, seed: int,
                 add_gif(writer, "eval/video", env.recorded_frames, episode, env.frames_per_sec)
             paths.append(os.path.join(video_dir, f"greedy-episode-{episode}.mp4"))
         env.close()
+        # ffmpeg can end without an error and leave a video cut short (by a full disk)
+        if cut := [path for path in paths if not whole_mp4(path)]:
+            for path in cut:
+                os.remove(path)
+            free = shutil.disk_usage(video_dir).free / 1e6
+            raise SystemExit(f"error: cannot write {cut[0]}: cut short ({free:,.3f} MB free)")
     except OSError as error:  # moviepy's has no errno, but all of ffmpeg's log (a full disk, say)
         env.recorded_frames = []  # or the wrapper warns at exit that it could not save them
         failed = paths[-1] if paths else video_dir
@@ -503,6 +509,25 @@ def record_episodes(env: gym.Env, act, video_dir: str, episodes: int, seed: int,
         free = f" ({shutil.disk_usage(video_dir).free / 1e6:,.3f} MB free)" if full else ""
         raise SystemExit(f"error: cannot write {failed}: {reason}{free}") from None
     return paths
+
+
+def whole_mp4(path: str) -> bool:
+    """Whether an MP4 file is whole: its top-level boxes (4-byte size, 4-byte type) fill it
+    exactly, and its index, `moov`, which ffmpeg writes last, is one of them."""
+    with open(path, "rb") as file:
+        data = file.read()
+    position, kinds = 0, set()
+    while position + 8 <= len(data):
+        size, kind = (
+            int.from_bytes(data[position : position + 4], "big"),
+            data[position + 4 : position + 8],
+        )
+        if size == 1:  # a 64-bit size follows the type
+            size = int.from_bytes(data[position + 8 : position + 16], "big")
+        if size < 8:  # 0: up to the end of the file, where ffmpeg had not yet set it
+            return False
+        position, kinds = position + size, kinds | {kind}
+    return position == len(data) and b"moov" in kinds
 
 
 def add_gif(writer, tag: str, frames: list[np.ndarray], step: int, fps: float) -> None:

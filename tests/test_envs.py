@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -427,7 +428,7 @@ def test_a_video_that_cannot_be_written_is_one_line_and_no_part_of_a_file(tmp_pa
     from moviepy.video.io.ImageSequenceClip import ImageSequenceClip
 
     def full_disk(clip, path, **kwargs):  # moviepy's error: ffmpeg's log, no errno
-        open(path, "wb").close()
+        Path(path).touch()
         raise OSError("[out#0/mp4] Could not write header: No space left on device\n\nThe video")
 
     monkeypatch.setattr(ImageSequenceClip, "write_videofile", full_disk)
@@ -438,4 +439,26 @@ def test_a_video_that_cannot_be_written_is_one_line_and_no_part_of_a_file(tmp_pa
     assert str(stop.value.code).startswith(
         f"error: cannot write {video}: No space left on device ("
     )
+    assert not list((tmp_path / "videos").iterdir())
+
+
+def test_a_video_cut_short_without_an_error_is_one_line_and_no_part_of_a_file(
+    tmp_path, monkeypatch
+):
+    from moviepy.video.io.ImageSequenceClip import ImageSequenceClip
+
+    env = envs.make("WindyGrid-v0", render_mode="rgb_array")
+    (video,) = envs.record_episodes(env, lambda obs: DOWN, str(tmp_path / "whole"), 1, seed=0)
+    data = Path(video).read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 2])
+    assert envs.whole_mp4(video) and not envs.whole_mp4(str(tmp_path / "cut.mp4"))
+
+    def cut_short(clip, path, **kwargs):  # ffmpeg ended well on a full disk, its index unwritten
+        Path(path).write_bytes(data[:-100])
+
+    monkeypatch.setattr(ImageSequenceClip, "write_videofile", cut_short)
+    with pytest.raises(SystemExit) as stop:
+        envs.record_episodes(env, lambda obs: DOWN, str(tmp_path / "videos"), 2, seed=0)
+    video = tmp_path / "videos" / "greedy-episode-0.mp4"
+    assert str(stop.value.code).startswith(f"error: cannot write {video}: cut short (")
     assert not list((tmp_path / "videos").iterdir())
