@@ -756,6 +756,11 @@ if __name__ == "__main__":
             file=sys.stderr,
         )
         raise SystemExit(130) from None
+    except SystemExit:  # an error line, say a full disk where the logs go: the data may still fit
+        if args.save_dataset is not None and dataset and not os.path.exists(args.save_dataset):
+            save_dataset(dataset, args.save_dataset)
+            print(f"{args.save_dataset} keeps the {len(dataset)} episodes so far", file=sys.stderr)
+        raise
     # The run is done, its files are whole and closed: a signal now only ends the process.
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)

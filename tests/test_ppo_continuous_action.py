@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from scripttools import assert_user_error, read_scalars, run_in_process
+from scripttools import assert_user_error, fill_disk_after, read_scalars, run_in_process
 
 import ppo
 import ppo_continuous_action as pca
@@ -159,3 +159,19 @@ def test_a_dataset_on_a_full_disk_is_one_line_saying_what_it_needs(tmp_path, mon
     # about 34 bytes a step (float32 observation, action, next observation, reward; 2 flags)
     assert re.search(r"it needs 0\.\d+ MB, [\d,]+\.\d+ MB free\)$", result.stderr.strip())
     assert not list(tmp_path.glob("data.pkl*"))
+
+
+def test_a_full_disk_where_the_logs_go_still_saves_the_dataset(tmp_path, monkeypatch):
+    fill_disk_after(monkeypatch, 3000)  # the event file fills it; the data go elsewhere
+    monkeypatch.setattr(os, "fsync", lambda fd: None)  # ... onto another disk
+    path = tmp_path / "data.pkl"
+    result = run_in_process(
+        "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "1000",
+        "--num-steps", "400", "--eval-episodes", "2", "--save-dataset", str(path),
+        "--runs-dir", str(tmp_path / "runs"), check=False,
+    )  # fmt: skip
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    keeps, error = result.stderr.strip().splitlines()
+    assert keeps.startswith(f"{path} keeps the ") and "events.out.tfevents" in error
+    with open(path, "rb") as file:
+        assert len(pickle.load(file)) >= 1
