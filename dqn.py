@@ -140,6 +140,13 @@ def check_args(args: Args) -> None:
         f"{args.total_timesteps}: the run would never train": (
             args.learning_starts >= (args.total_timesteps or math.inf)
         ),
+        # minibatches are drawn with replacement: a batch larger than what is stored repeats it
+        f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}: "
+        "every minibatch would repeat transitions": args.batch_size > args.buffer_size,
+        f"--batch-size {args.batch_size} is larger than --learning-starts "
+        f"{args.learning_starts}: the first minibatches would repeat transitions": (
+            args.batch_size > args.learning_starts
+        ),
         "--hidden-sizes needs at least one layer, each of at least 1 unit": (
             not args.hidden_sizes or min(args.hidden_sizes) < 1
         ),
