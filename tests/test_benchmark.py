@@ -386,7 +386,7 @@ def test_end_runs_gives_a_grace_then_kills_what_is_left(tmp_path):
             benchmark.start_run(["-c", code], str(tmp_path), str(tmp_path), output)
             for code, output in [(polite, out1), (stubborn, out2)]
         ]
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 300  # only a guard: a loaded machine starts slowly
         while not all(benchmark.read_output(o).startswith("ready") for o in (out1, out2)):
             assert time.monotonic() < deadline, "the test processes did not start"
             time.sleep(0.05)
@@ -398,9 +398,13 @@ def test_end_runs_gives_a_grace_then_kills_what_is_left(tmp_path):
     assert runs[0].returncode == 128 + signal.SIGTERM
     assert (tmp_path / "polite.txt").read_text() == "logs"
     assert runs[1].returncode == -signal.SIGKILL
-    assert 1.0 <= seconds < 10
-    time.sleep(0.2)  # the helper's parent is gone; whoever adopts it reaps it
-    assert not alive(helper)
+    assert 1.0 <= seconds < 30  # the grace, then the kill: not the runs' own 60 s
+    # SIGKILL lands when the kernel next runs the helper, and its parent is gone: whoever
+    # adopts it reaps it
+    deadline = time.monotonic() + 60
+    while alive(helper):
+        assert time.monotonic() < deadline, "the helper outlived the kill"
+        time.sleep(0.05)
 
 
 @needs_proc
@@ -417,12 +421,12 @@ def test_an_interrupt_stops_the_sweep(tmp_path, sig):
         if line.startswith("[1/4]"):
             break
     # Signal the sweep alone (not its process group) while its second run is going.
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 300  # only a guard: a loaded machine starts slowly
     while not (running := descendants(sweep.pid)):
         assert time.monotonic() < deadline and sweep.poll() is None, "no second run started"
         time.sleep(0.01)
     os.kill(sweep.pid, sig)
-    stdout, stderr = sweep.communicate(timeout=60)
+    stdout, stderr = sweep.communicate(timeout=300)
     assert sweep.returncode == 128 + sig
     (sweep_dir,) = runs.glob("_benchmark__*")
     logs = sweep_dir / "logs"

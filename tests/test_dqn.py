@@ -328,7 +328,7 @@ def test_a_bad_flag_is_one_line_from_the_command_line_too(tmp_path):
 def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     result = interrupt_script(
         "dqn.py", "--total-timesteps", "100000", "--learning-starts", "100", "--runs-dir",
-        str(tmp_path), sig=signal.SIGTERM,
+        str(tmp_path), sig=signal.SIGTERM, wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()

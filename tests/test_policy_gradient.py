@@ -497,7 +497,8 @@ def test_progress_follows_the_budget_that_ends_the_run(name, tmp_path):
 
 
 def test_a_killed_run_keeps_its_scalars(tmp_path):
-    # A run far from its first progress report, killed with SIGKILL after its first seconds.
+    # Runs far from their first progress report, killed with SIGKILL once their event files
+    # hold episodes (scalars are written at least every 5 s of training), whatever the load.
     runs = tmp_path / "runs"
     processes = [
         subprocess.Popen(
@@ -507,25 +508,32 @@ def test_a_killed_run_keeps_its_scalars(tmp_path):
         )
         for script in ["a2c.py", "qlearning_tabular.py"]
     ]  # fmt: skip
-    deadline = time.monotonic() + 60
-    while len(list(runs.glob("*"))) < 2 and time.monotonic() < deadline:
+    written = {}  # episodes each event file held before the kill
+
+    def episodes_logged(run_dir):
+        return len(read_scalars(run_dir).get("charts/episodic_return", []))
+
+    deadline = time.monotonic() + 600  # only a guard against a run that never writes
+    while len(written) < 2 or min(written.values()) <= 10:
+        assert all(p.poll() is None for p in processes), "a run stopped by itself"
+        assert time.monotonic() < deadline, f"no scalars written: {written}"
+        written = {run_dir: episodes_logged(run_dir) for run_dir in runs.glob("*")}
         time.sleep(0.2)
-    time.sleep(8)  # training started; scalars are written at least every 5 s
     for process in processes:
         process.kill()
         process.wait()
-    run_dirs = sorted(runs.iterdir())
-    assert len(run_dirs) == 2
-    for run_dir in run_dirs:
-        assert len(read_scalars(run_dir).get("charts/episodic_return", [])) > 10, run_dir.name
+    assert sorted(runs.iterdir()) == sorted(written)
+    for run_dir, episodes in written.items():
+        assert episodes_logged(run_dir) >= episodes, run_dir.name  # the kill lost none
 
 
 def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
     # a real process: the signal reaches it once the first progress line is out
     result = interrupt_script(
-        "reinforce.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT
-    )
-    assert result.stdout.startswith("[ 10%] episode=2000 global_step=")
+        "reinforce.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path),
+        sig=signal.SIGINT, wait_for="[ 10%]",
+    )  # fmt: skip
+    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=2000 global_step=")
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     (run_dir,) = tmp_path.iterdir()

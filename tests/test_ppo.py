@@ -315,9 +315,10 @@ def test_a_minibatch_of_one_sample_is_one_clear_line_not_a_silent_zero_gradient(
 
 def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
     result = interrupt_script(
-        "ppo.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT
-    )
-    assert result.stdout.startswith("[ 10%] episode=2000 global_step=")
+        "ppo.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT,
+        wait_for="[ 10%]",
+    )  # fmt: skip
+    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=2000 global_step=")
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     (run_dir,) = tmp_path.iterdir()

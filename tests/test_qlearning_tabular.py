@@ -274,7 +274,7 @@ def test_the_step_budget_ends_the_run_mid_episode_and_the_interval_evaluations_f
 def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     result = interrupt_script(
         "qlearning_tabular.py", "--total-episodes", "50000", "--runs-dir", str(tmp_path),
-        sig=signal.SIGINT,
+        sig=signal.SIGINT, wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130
     assert "Traceback" not in result.stderr
