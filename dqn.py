@@ -69,7 +69,7 @@ class Args:
     """the target network update rate (1: a hard copy)"""
     target_network_frequency: int = 100
     """the timesteps it takes to update the target network"""
-    batch_size: int = 64
+    batch_size: int = 128
     """the batch size of samples from the replay memory"""
     start_e: float = 1.0
     """the starting epsilon for exploration"""

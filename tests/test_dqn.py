@@ -288,8 +288,10 @@ def test_bad_input_is_one_clear_line(tmp_path):
         (["--batch-size", "100000"],
          ["--batch-size 100000 is larger than --buffer-size 30000: every minibatch would repeat",
           "--batch-size 100000 is larger than --learning-starts 1000: the first minibatches"]),
-        (["--buffer-size", "1"], ["--batch-size 64 is larger than --buffer-size 1"]),
-        (["--learning-starts", "10"], ["--batch-size 64 is larger than --learning-starts 10"]),
+        (["--buffer-size", "1"],
+         [f"--batch-size {Args.batch_size} is larger than --buffer-size 1"]),
+        (["--learning-starts", "10"],
+         [f"--batch-size {Args.batch_size} is larger than --learning-starts 10"]),
         (["--hidden-sizes", "0"], ["--hidden-sizes"]),
         (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
         (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
@@ -327,7 +329,7 @@ def test_a_bad_flag_is_one_line_from_the_command_line_too(tmp_path):
 
 def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     result = interrupt_script(
-        "dqn.py", "--total-timesteps", "100000", "--learning-starts", "100", "--runs-dir",
+        "dqn.py", "--total-timesteps", "20000", "--learning-starts", "200", "--runs-dir",
         str(tmp_path), sig=signal.SIGTERM, wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130 and "Traceback" not in result.stderr
@@ -335,5 +337,5 @@ def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     assert line.startswith("interrupted at global_step=") and "keeps the logs" in line
     (run_dir,) = tmp_path.iterdir()
     scalars = read_scalars(run_dir)
-    assert scalars["charts/episodic_return"][-1][0] >= 10_000  # past the first tenth
+    assert scalars["charts/episodic_return"][-1][0] >= 2_000  # past the first tenth
     assert "eval/episodic_return" not in scalars  # it stopped before the evaluation

@@ -144,7 +144,7 @@ def test_a_classic_control_video_without_pygame_is_one_clear_line(tmp_path, monk
 
 
 TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
-               "dqn": ["--total-timesteps", "600", "--learning-starts", "100"],
+               "dqn": ["--total-timesteps", "600", "--learning-starts", "200"],
                "ppo_continuous_action": ["--env-id", "InvertedPendulum-v5", "--total-timesteps",
                                          "1000", "--num-steps", "500"]}  # fmt: skip
 
