@@ -328,8 +328,9 @@ def test_a_bad_flag_is_one_line_from_the_command_line_too(tmp_path):
 
 
 def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
+    # the first tenth ends with the episode past 5,000 steps (episodes last at most 200): "[ 10%]"
     result = interrupt_script(
-        "dqn.py", "--total-timesteps", "20000", "--learning-starts", "200", "--runs-dir",
+        "dqn.py", "--total-timesteps", "50000", "--learning-starts", "200", "--runs-dir",
         str(tmp_path), sig=signal.SIGTERM, wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130 and "Traceback" not in result.stderr
@@ -337,5 +338,5 @@ def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     assert line.startswith("interrupted at global_step=") and "keeps the logs" in line
     (run_dir,) = tmp_path.iterdir()
     scalars = read_scalars(run_dir)
-    assert scalars["charts/episodic_return"][-1][0] >= 2_000  # past the first tenth
+    assert scalars["charts/episodic_return"][-1][0] >= 5_000  # past the first tenth
     assert "eval/episodic_return" not in scalars  # it stopped before the evaluation
