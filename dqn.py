@@ -69,6 +69,7 @@ class Args:
     """the target network update rate (1: a hard copy)"""
     target_network_frequency: int = 100
     """the timesteps it takes to update the target network"""
+    # CleanRL's 128: at 64 the noise in Q flipped greedy actions whose values differ by a step
     batch_size: int = 128
     """the batch size of samples from the replay memory"""
     start_e: float = 1.0
