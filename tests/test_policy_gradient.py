@@ -528,7 +528,7 @@ def test_a_killed_run_keeps_its_scalars(tmp_path):
 
 
 def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
-    # a real process: the signal reaches it once the first progress line is out
+    # a real process: the signal reaches it once the first tenth's progress line is out
     result = interrupt_script(
         "reinforce.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path),
         sig=signal.SIGINT, wait_for="[ 10%]",
