@@ -73,7 +73,8 @@ class Args:
     """the target network update rate (1: a hard copy)"""
     target_network_frequency: int = 100
     """the timesteps it takes to update the target network"""
-    batch_size: int = 64
+    # CleanRL's 128: at 64 the noise in Q flipped greedy actions whose values differ by a step
+    batch_size: int = 128
     """the batch size of samples from the replay memory"""
     start_e: float = 1.0
     """the starting epsilon for exploration"""
@@ -143,6 +144,13 @@ def check_args(args: Args) -> None:
         f"--learning-starts {args.learning_starts} is not below --total-timesteps "
         f"{args.total_timesteps}: the run would never train": (
             args.learning_starts >= (args.total_timesteps or math.inf)
+        ),
+        # minibatches are drawn with replacement: a batch larger than what is stored repeats it
+        f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}: "
+        "every minibatch would repeat transitions": args.batch_size > args.buffer_size,
+        f"--batch-size {args.batch_size} is larger than --learning-starts "
+        f"{args.learning_starts}: the first minibatches would repeat transitions": (
+            args.batch_size > args.learning_starts
         ),
         "--hidden-sizes needs at least one layer, each of at least 1 unit": (
             not args.hidden_sizes or min(args.hidden_sizes) < 1
