@@ -12,7 +12,10 @@ interval. `--capture-video` records the first closed-loop episodes; `--track` lo
 
 import atexit
 import contextlib
+import errno
+import glob
 import io
+import json
 import math
 import os
 import pickle
@@ -22,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -117,6 +121,9 @@ TENSORBOARD_VIDEO_FPS = 25
 # The joint whose predicted and recorded torque are plotted (Hopper: 0 thigh, 1 leg, 2 foot).
 PLOT_JOINT = 0
 SEED_MAX = 2**32 - 1  # np.random.seed refuses anything outside [0, 2**32 - 1]
+# About what a run writes, for the space a full disk needs: each plot (PNG file and its copy
+# in the event file), each video (a 1,000-step MP4 at 480 x 480), the scalars and texts.
+FIGURE_BYTES, VIDEO_BYTES, EVENT_BYTES = 200_000, 3_000_000, 100_000
 
 
 def normalized_score(episode_return):
@@ -239,14 +246,66 @@ def cache_name(cache_dir):
     return cache_dir or hub_constants.HF_HUB_CACHE
 
 
+def safetensors_sizes(path):
+    """The size of a safetensors file, and the size its header says it has (None where the
+    header itself is cut off): 8 bytes of header length, the JSON header, then the tensors."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        header_length = int.from_bytes(f.read(8), "little")
+        if size < 8 or 8 + header_length > size:
+            return size, None
+        try:
+            header = json.loads(f.read(header_length))
+            ends = [t["data_offsets"][1] for key, t in header.items() if key != "__metadata__"]
+        except (ValueError, TypeError, KeyError, IndexError):
+            return size, None
+    return size, 8 + header_length + max(ends, default=0)
+
+
+def check_model_folder(path, name):
+    """One line for a model folder that a cut-off save left behind (save_pretrained writes
+    config.json, then the weights): both must be there, and whole."""
+    files = set(os.listdir(path))
+    weights = {"model.safetensors", "pytorch_model.bin", "model.safetensors.index.json"} & files
+    missing = ["config.json"] if "config.json" not in files else []
+    missing += [] if weights else ["model.safetensors"]
+    if missing:
+        raise SystemExit(
+            f"error: model folder {name} is incomplete: it has no {' and no '.join(missing)} "
+            "(a save that was cut off, or no folder written by save_pretrained)"
+        )
+    try:
+        with open(os.path.join(path, "config.json")) as f:
+            json.load(f)
+    except ValueError:
+        raise SystemExit(
+            f"error: model folder {name} is truncated: its config.json is no complete JSON "
+            "(a save that was cut off); save the model again"
+        ) from None
+    if "model.safetensors" in files:
+        size, expected = safetensors_sizes(os.path.join(path, "model.safetensors"))
+        if expected is None or size < expected:
+            whole = f"of the {expected} its header lists" if expected else "and no whole header"
+            raise SystemExit(
+                f"error: model folder {name} is truncated: its model.safetensors holds {size} "
+                f"bytes {whole} (a save that was cut off); save the model again"
+            )
+
+
 def load_model(name, cache_dir=None):
     """DecisionTransformerModel from a local folder or a Hub id (cached); one-line SystemExit."""
     hint = "pass local paths: --model FOLDER (written by save_pretrained) --dataset FILE.pkl"
     local = is_local_path(name, "model")
     if local:
         path, kwargs = os.path.expanduser(name), {}
+        if not os.path.isdir(path) and os.path.isdir(path + ".partial"):
+            raise SystemExit(
+                f"error: model folder not found: {name}; {name}.partial is an incomplete save "
+                "(its run was killed while saving)"
+            )
         if not os.path.isdir(path):
             raise SystemExit(f"error: model folder not found: {name}; {hint}")
+        check_model_folder(path, name)
     else:
         reason = hub_unreachable(name, "config.json", "model")
         path, kwargs = name, {"cache_dir": cache_dir, "local_files_only": reason is not None}
@@ -666,7 +725,7 @@ def plot_open_loop(pred, recorded, joint, title, path):
     ax.set(xlabel="step", ylabel=f"torque, joint {joint}", title=title, ylim=(-1.1, 1.1))
     ax.legend(loc="upper right")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     return fig
 
 
@@ -684,7 +743,7 @@ def plot_returns(dataset_returns, marks, path):
     if marks:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     return fig
 
 
@@ -697,6 +756,65 @@ def signals_held():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def no_space_left(path, needed_bytes):
+    """The one line for a full disk: the file, the space free on its device, the space needed."""
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(folder):
+        folder = os.path.dirname(folder)
+    free = shutil.disk_usage(folder).free
+    return SystemExit(
+        f"error: no space left on the device to write {path}: {free / 1e6:.1f} MB free, about "
+        f"{needed_bytes / 1e6:.1f} MB needed; free some space and run again"
+    )
+
+
+def is_disk_full(error):
+    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def held_writes(writer, space_needed):
+    """Every write of `writer` holds SIGINT and SIGTERM (see signals_held), and a full disk in
+    it is one line naming the event file. TensorBoard writes in a thread: its error comes back
+    at the writer's next call (so flush before close)."""
+    (event_file,) = glob.glob(os.path.join(writer.log_dir, "events.out.tfevents.*"))
+
+    def held(method):
+        def write(*args, **kwargs):
+            with signals_held():
+                try:
+                    return method(*args, **kwargs)
+                except OSError as error:
+                    if is_disk_full(error):
+                        raise no_space_left(event_file, space_needed()) from None
+                    raise
+
+        return write
+
+    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):
+        setattr(writer, method, held(getattr(writer, method)))
+
+
+def quiet_disk_full(hook):
+    """threading.excepthook: a full disk in TensorBoard's writer thread prints no traceback;
+    the main thread reports it in one line at its next write."""
+    if not is_disk_full(hook.exc_value):
+        threading.__excepthook__(hook)
+
+
+def save_figure(fig, path):
+    """A PNG written whole or not at all: into a file beside it, then renamed into place."""
+    partial = f"{path}.partial"
+    try:
+        fig.savefig(partial, format="png")
+        os.replace(partial, path)
+    except BaseException as error:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(partial)
+        if is_disk_full(error):
+            raise no_space_left(path, 2 * FIGURE_BYTES) from None
+        raise
 
 
 def fmt(x):
@@ -802,10 +920,20 @@ if __name__ == "__main__":
         except Exception as e:  # not logged in, no network: the folder holds nothing yet
             shutil.rmtree(run_dir, ignore_errors=True)
             raise SystemExit(f"error: --track: W&B did not start: {describe(e)}") from None
-    writer = SummaryWriter(run_dir)
+
+    def space_needed():  # about what a run writes: two plots, the videos, scalars and texts
+        videos = args.video_episodes if args.capture_video else 0
+        return 2 * FIGURE_BYTES + videos * VIDEO_BYTES + EVENT_BYTES
+
+    threading.excepthook = quiet_disk_full
+    try:
+        writer = SummaryWriter(run_dir)  # its first event is written and flushed here
+    except OSError as e:
+        if is_disk_full(e):
+            raise no_space_left(run_dir, space_needed()) from None
+        raise
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
-    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):  # signals_held
-        setattr(writer, method, signals_held()(getattr(writer, method)))
+    held_writes(writer, space_needed)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -848,6 +976,11 @@ if __name__ == "__main__":
             writer.add_scalar(f"open_loop/{name}_{key}", summary[f"{name}_{key}"], 0)
         for j, c in enumerate(corr):
             writer.add_scalar(f"open_loop/{name}_corr_joint{j}", c, 0)
+    if low == best:  # e.g. one trajectory long enough: "low" measured the best one again
+        print(
+            f"open loop low: the same trajectory as best: none longer than --low-min-length "
+            f"{args.low_min_length} steps has a lower return (a lower value finds one)"
+        )
     summary["open_loop_seconds"] = open_loop_seconds
     print(f"open loop: {sum(len(x[0]) for x in protocol)} steps in {open_loop_seconds:.3f} s")
     writer.add_scalar("open_loop/seconds", open_loop_seconds, 0)
@@ -954,6 +1087,7 @@ if __name__ == "__main__":
     stage = "the returns plot"
     fig = plot_returns(returns, marks, os.path.join(run_dir, "dataset_returns.png"))
     writer.add_figure("dataset/returns", fig, 0)
+    writer.flush()  # a write that failed in TensorBoard's thread is raised here, close hides it
     writer.close()
     if args.track:
         wandb.finish()

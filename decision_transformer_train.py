@@ -12,6 +12,8 @@ clipping. The saved model folder carries the normalisation, the return scale and
 """
 
 import contextlib
+import errno
+import glob
 import math
 import os
 import pickle
@@ -20,6 +22,7 @@ import re
 import shutil
 import signal
 import sys
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -91,12 +94,12 @@ class Args:
     """returns-to-go are divided by this before they enter the model"""
     max_episode_steps: int = 1000
     """the env's time limit in the closed loop; later timesteps share the last embedding"""
-    precision: Literal["bf16", "fp32"] = "bf16"
-    """bf16: autocast the forward and backward to bfloat16 (AMX on recent CPUs); fp32: none"""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """bf16 autocast or plain fp32; auto: bf16 where the device has bf16 matmuls, else fp32"""
     attn_implementation: Literal["eager", "sdpa"] = "eager"
     """attention: GPT-2's own matmuls (faster here under bf16) or torch's scaled_dot_product"""
-    threads: int | None = None
-    """torch's CPU threads (default: PyTorch's own, one per core)"""
+    threads: int = 1
+    """torch's CPU threads (more help an idle many-core CPU, and slow a shared one down)"""
     target_return: tuple[float, ...] = (3600.0, 1800.0)
     """returns to condition the closed-loop evaluations on (the paper's two for Hopper)"""
     eval_episodes: int = 10
@@ -115,6 +118,10 @@ D4RL_HOPPER_RANDOM = -20.272305
 D4RL_HOPPER_EXPERT = 3234.3
 LOG_EVERY = 100  # updates between logged losses (each the mean over those updates)
 TENSORBOARD_VIDEO_FPS = 25  # the GIF copy in TensorBoard: every n-th frame, half the size
+# CPU features that multiply bf16 matrices in hardware (torch.cpu.get_capabilities() names):
+# without one, oneDNN emulates bf16 and autocast is slower than fp32, 12x on an AVX2-only EPYC.
+NATIVE_BF16 = {"amx_bf16": "AMX-BF16", "avx512_bf16": "AVX512-BF16", "bf16": "Arm BF16"}
+SCALAR_EVENT_BYTES = 60  # one add_scalar in the event file, its record's framing included
 
 
 def check_args(args: Args) -> None:
@@ -150,7 +157,6 @@ def check_args(args: Args) -> None:
             "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
             "--return-scale must be > 0": args.return_scale <= 0,
             "--target-return needs at least one value": not args.target_return,
-            "--threads must be at least 1": args.threads is not None and args.threads < 1,
         }
         problems += [message for message, bad in checks.items() if bad]
     if problems:
@@ -293,6 +299,28 @@ def make_model(state_dim: int, act_dim: int, args: Args) -> DecisionTransformerM
     return DecisionTransformerModel(config)
 
 
+def native_bf16(device: torch.device) -> str | None:
+    """What multiplies bf16 matrices in hardware on this device, or None where nothing does."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device) if torch.cuda.is_bf16_supported() else None
+    capabilities = torch.cpu.get_capabilities()
+    found = [name for feature, name in NATIVE_BF16.items() if capabilities.get(feature)]
+    return ", ".join(found) or None
+
+
+def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
+    """The precision to train in, and why, as printed and logged: auto is bf16 only where bf16
+    matmuls are native; elsewhere bf16 autocast is emulated, far slower than fp32."""
+    native = native_bf16(device)
+    where = "this GPU" if device.type == "cuda" else "this CPU"
+    if precision != "auto":
+        slow = "" if precision == "fp32" or native else f"; {where} has no native bf16: slow"
+        return precision, f"--precision {precision}{slow}"
+    if native:
+        return "bf16", f"auto: {where} has native bf16 ({native})"
+    return "fp32", f"auto: {where} has no native bf16 ({', '.join(NATIVE_BF16.values())})"
+
+
 @contextlib.contextmanager
 def signals_held():
     """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
@@ -302,6 +330,74 @@ def signals_held():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def no_space_left(path: str, needed_bytes: float) -> SystemExit:
+    """The one line for a full disk: the file, the space free on its device, the space needed."""
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(folder):
+        folder = os.path.dirname(folder)
+    free = shutil.disk_usage(folder).free
+    return SystemExit(
+        f"error: no space left on the device to write {path}: {free / 1e6:.1f} MB free, about "
+        f"{needed_bytes / 1e6:.1f} MB needed; free some space and run again"
+    )
+
+
+def is_disk_full(error: BaseException) -> bool:
+    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def model_bytes(model: torch.nn.Module) -> int:
+    """About what save_pretrained writes: the weights (safetensors), its config a few KB."""
+    return sum(p.numel() * p.element_size() for p in model.parameters()) + 20_000
+
+
+def save_model(model: DecisionTransformerModel, model_dir: str) -> None:
+    """save_pretrained whole or not at all: into a sibling folder, synced, then renamed into
+    place (one atomic step), so a kill or a full disk mid-save leaves no half model folder."""
+    partial = model_dir + ".partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        model.save_pretrained(partial)
+        for name in os.listdir(partial):
+            with open(os.path.join(partial, name), "rb") as f:
+                os.fsync(f.fileno())
+        os.rename(partial, model_dir)
+    except BaseException as error:  # Ctrl-C included: no half folder stays behind
+        shutil.rmtree(partial, ignore_errors=True)
+        if is_disk_full(error):
+            raise no_space_left(model_dir, model_bytes(model)) from None
+        raise
+
+
+def held_writes(writer: SummaryWriter, space_needed) -> None:
+    """Every write of `writer` holds SIGINT and SIGTERM (see signals_held), and a full disk in
+    it is one line naming the event file. TensorBoard writes in a thread: its error comes back
+    at the writer's next call (so flush before close)."""
+    (event_file,) = glob.glob(os.path.join(writer.log_dir, "events.out.tfevents.*"))
+
+    def held(method):
+        def write(*args, **kwargs):
+            with signals_held():
+                try:
+                    return method(*args, **kwargs)
+                except OSError as error:
+                    if is_disk_full(error):
+                        raise no_space_left(event_file, space_needed()) from None
+                    raise
+
+        return write
+
+    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):
+        setattr(writer, method, held(getattr(writer, method)))
+
+
+def quiet_disk_full(hook: threading.ExceptHookArgs) -> None:
+    """threading.excepthook: a full disk in TensorBoard's writer thread prints no traceback;
+    the main thread reports it in one line at its next write."""
+    if not is_disk_full(hook.exc_value):
+        threading.__excepthook__(hook)
 
 
 def action_mse(model: DecisionTransformerModel, batch: dict) -> torch.Tensor:
@@ -320,6 +416,15 @@ def action_mse(model: DecisionTransformerModel, batch: dict) -> torch.Tensor:
 def learning_rate_at(update: int, args: Args) -> float:
     """The paper's schedule: linear warmup over --warmup-updates, then constant."""
     return args.learning_rate * min((update + 1) / args.warmup_updates, 1.0)
+
+
+def rate_text(updates: int, seconds: float) -> str:
+    """The training speed as a person reads it: updates/s to 2 significant digits, or seconds
+    per update where it is below one a second (an int of updates/s would print 0)."""
+    rate = updates / max(seconds, 1e-9)
+    key, value = ("updates/s", rate) if rate >= 1 else ("s/update", 1 / rate)
+    decimals = max(0, 1 - math.floor(math.log10(value)))
+    return f"{key}={value:.{decimals}f}"
 
 
 def normalized_score(episode_return):
@@ -392,9 +497,9 @@ if __name__ == "__main__":
             import wandb
         except ImportError:
             raise SystemExit("error: --track needs wandb: pip install wandb") from None
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    precision, precision_reason = resolve_precision(args.precision, device)
     if args.capture_video:  # MuJoCo reads it when first imported: render off-screen, no display
         os.environ.setdefault("MUJOCO_GL", "egl")
     trajectories = load_trajectories(args.dataset, args.dataset_repo)
@@ -464,15 +569,28 @@ if __name__ == "__main__":
         except Exception as error:  # not logged in, no network: the folder holds nothing yet
             shutil.rmtree(run_dir, ignore_errors=True)
             raise SystemExit(f"error: --track: W&B did not start: {error}") from None
-    writer = SummaryWriter(run_dir)
-    for method in ("add_scalar", "add_text", "add_figure", "flush", "close"):  # signals_held
-        setattr(writer, method, signals_held()(getattr(writer, method)))
+    model_dir = os.path.join(run_dir, "model")
+    update, train_seconds = 0, 0.0
+
+    def space_needed():  # about what the rest of the run writes: scalars, the model folder
+        scalars = 5 * (args.total_updates - update) / LOG_EVERY + 4 * args.eval_episodes + 100
+        model_left = args.save_model and not os.path.isdir(model_dir)
+        return scalars * SCALAR_EVENT_BYTES + (model_bytes(model) if model_left else 0)
+
+    threading.excepthook = quiet_disk_full
+    try:
+        writer = SummaryWriter(run_dir)  # its first event is written and flushed here
+    except OSError as error:
+        if is_disk_full(error):
+            raise no_space_left(run_dir, space_needed()) from None
+        raise
+    held_writes(writer, space_needed)
+    hyperparameters = {**vars(args), "precision": f"{precision} ({precision_reason})"}
     writer.add_text(
         "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items()),
     )
     writer.add_text("dataset", f"{args.dataset}: {dataset_summary}")
-    model_dir = os.path.join(run_dir, "model")
     eval_envs = make_eval_envs(args)
 
     def evaluate(update):  # the closed loop at every target; logged at this update
@@ -487,14 +605,14 @@ if __name__ == "__main__":
         model.train()
         return results
 
-    update, train_seconds = 0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         print(
             f"dataset {args.dataset}: {dataset_summary}; model "
-            f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters"
+            f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters; precision "
+            f"{precision} ({precision_reason})"
         )
         # Training: the loop over gradient steps, each on a fresh batch of windows.
         loss_sum, losses_summed = torch.zeros(()), 0  # no .item() a step: it would sync
@@ -505,7 +623,7 @@ if __name__ == "__main__":
                 group["lr"] = learning_rate_at(update, args)
             batch = sample_windows(data, args.batch_size, args.context, rng)
             batch = {key: value.to(device) for key, value in batch.items()}
-            with torch.autocast(device.type, torch.bfloat16, enabled=args.precision == "bf16"):
+            with torch.autocast(device.type, torch.bfloat16, enabled=precision == "bf16"):
                 loss = action_mse(model, batch)
             optimizer.zero_grad()
             loss.backward()
@@ -517,19 +635,19 @@ if __name__ == "__main__":
 
             report = 10 * update // args.total_updates > 10 * reported // args.total_updates
             evaluate_now = args.eval_interval and update % args.eval_interval == 0
-            if update % LOG_EVERY == 0 or report or evaluate_now:
+            overdue = time.perf_counter() - last_print >= 30.0  # a slow run's 100 updates take long
+            if update % LOG_EVERY == 0 or report or evaluate_now or overdue:
                 train_seconds += time.perf_counter() - started
                 action_loss = loss_sum.item() / losses_summed
                 loss_sum, losses_summed = torch.zeros(()), 0
-                sps = int(update / train_seconds)
                 writer.add_scalar("losses/action_mse", action_loss, update)
                 writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], update)
-                writer.add_scalar("charts/SPS", sps, update)
-                if report or time.perf_counter() - last_print >= 30.0:
+                writer.add_scalar("charts/SPS", update / train_seconds, update)  # updates/s
+                if report or overdue:
                     reported, last_print = update, time.perf_counter()
                     print(
                         f"[{100 * update / args.total_updates:3.0f}%] update={update} "
-                        f"action_mse={action_loss:.4f} SPS={sps}"
+                        f"action_mse={action_loss:.4f} {rate_text(update, train_seconds)}"
                     )
                 if evaluate_now and update < args.total_updates:
                     results = evaluate(update)
@@ -542,7 +660,7 @@ if __name__ == "__main__":
 
         # Evaluation: the closed loop at every target, the first one's episodes as eval/*.
         if args.save_model:
-            model.save_pretrained(model_dir)
+            save_model(model, model_dir)
             print(f"model saved to {model_dir}")
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
         if video_dir:  # the recording sub-envs replace the plain ones for this last evaluation
@@ -584,11 +702,17 @@ if __name__ == "__main__":
         writer.flush()
         kept = "logs written so far"
         if args.save_model and update and not os.path.isdir(model_dir):
-            model.save_pretrained(model_dir)
-            kept += f", and the model at that update in {model_dir}"
+            with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C: no model, no half
+                save_model(model, model_dir)
+                kept += f", and the model at that update in {model_dir}"
         print(f"interrupted at update={update}: {run_dir} keeps the {kept}", file=sys.stderr)
         raise SystemExit(130) from None
+    except OSError as error:  # a full disk in a write that names no file of its own (a video)
+        if not is_disk_full(error):
+            raise
+        raise no_space_left(error.filename or run_dir, space_needed()) from None
     eval_envs.close()
+    writer.flush()  # a write that failed in TensorBoard's thread is raised here, close hides it
     writer.close()
     if args.track:
         wandb.finish()

@@ -1,4 +1,5 @@
 import dataclasses
+import errno
 import json
 import os
 import pickle
@@ -8,6 +9,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import gymnasium as gym
@@ -16,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
+from matplotlib.figure import Figure
 from scripttools import ROOT, assert_user_error, read_scalars, run_in_process, run_script
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
@@ -279,7 +282,7 @@ def test_load_errors(local, trajectories, tmp_path):
     with pytest.raises(SystemExit, match="error: dataset file not found"):
         load_dataset(str(tmp_path / "missing.pkl"), repo_id="unused")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(SystemExit, match="error: could not load a DecisionTransformerModel"):
+    with pytest.raises(SystemExit, match="is incomplete: it has no config.json and no model"):
         load_model(str(tmp_path / "empty"))
     # Another architecture's folder would load with random weights where names differ.
     GPT2Model(GPT2Config(n_layer=1, n_embd=16, n_head=2, vocab_size=4)).save_pretrained(
@@ -676,3 +679,72 @@ def test_an_interrupt_keeps_the_logs_and_says_where(local, tmp_path, sig):
     scalars = read_scalars(run_dir)
     assert scalars["dataset/trajectories"] == [(0, len(LENGTHS))]
     assert "open_loop/best_mae" in scalars and "open_loop/seconds" in scalars
+
+
+def cut_short(path, keep):
+    data = Path(path).read_bytes()
+    Path(path).write_bytes(data[: keep(len(data))])
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda d: (d / "model.safetensors").unlink(), "incomplete: it has no model.safetensors"),
+        (lambda d: (d / "config.json").unlink(), "is incomplete: it has no config.json"),
+        (lambda d: cut_short(d / "config.json", lambda n: n // 2), "truncated: its config.json"),
+        (lambda d: cut_short(d / "model.safetensors", lambda n: n - 100),
+         "truncated: its model.safetensors holds"),
+        (lambda d: cut_short(d / "model.safetensors", lambda n: 20), "and no whole header"),
+    ],
+    ids=["no-weights", "no-config", "config-cut", "weights-cut", "header-cut"],
+)  # fmt: skip
+def test_a_cut_off_model_folder_is_one_line(local, tmp_path, damage, message):
+    folder = tmp_path / "model"
+    shutil.copytree(local["model"], folder)
+    damage(folder)
+    result = run_in_process(SCRIPT, "--model", str(folder), "--dataset", local["dataset"],
+                            "--runs-dir", str(tmp_path / "runs"), check=False)  # fmt: skip
+    assert_user_error(result, f"error: model folder {folder} ", message)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_killed_save_is_named_as_such(local, tmp_path):
+    shutil.copytree(local["model"], tmp_path / "model.partial")
+    with pytest.raises(SystemExit, match=r"model.partial is an incomplete save"):
+        load_model(str(tmp_path / "model"))
+
+
+def test_low_says_when_it_is_the_best_trajectory(local, tmp_path):
+    returns = [t["rewards"].sum() for t in load_dataset(local["dataset"], "unused")]
+    assert np.argmax(returns) == 0  # the 200-step one: the only one longer than 180 steps
+    common = ["--model", local["model"], "--dataset", local["dataset"], "--horizon", "20",
+              "--runs-dir", str(tmp_path)]  # fmt: skip
+    alone = run_in_process(SCRIPT, *common, "--low-min-length", "180")
+    assert alone.summary["low_return"] == alone.summary["best_return"]
+    assert (
+        "open loop low: the same trajectory as best: none longer than --low-min-length 180 "
+        "steps has a lower return" in alone.stdout
+    )
+    others = run_in_process(SCRIPT, *common)  # three longer than 150 steps
+    assert others.summary["low_return"] < others.summary["best_return"]
+    assert "the same trajectory as best" not in others.stdout
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_partial_file(local, tmp_path, monkeypatch):
+    """The disk fills while the first plot is written: one line names it, no part of it
+    stays, and the event file written so far reads."""
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)  # the script sets its own
+
+    def savefig_until_full(self, path, **kwargs):
+        Path(path).write_bytes(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Figure, "savefig", savefig_until_full)
+    result = run_in_process(SCRIPT, "--model", local["model"], "--dataset", local["dataset"],
+                            "--horizon", "20", "--runs-dir", str(tmp_path),
+                            check=False)  # fmt: skip
+    (run_dir,) = tmp_path.iterdir()
+    png = run_dir / "open_loop_best_joint0.png"
+    assert_user_error(result, f"no space left on the device to write {png}: ", "MB free, about")
+    assert sorted(p.name for p in run_dir.iterdir() if "tfevents" not in p.name) == []
+    assert read_scalars(run_dir)["open_loop/best_mae"]

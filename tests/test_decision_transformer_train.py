@@ -2,10 +2,14 @@
 trajectories; a tiny run learns, loads in decision_transformer_eval.py, repeats itself; bad
 data is one line. And ppo_continuous_action.py --save-dataset, which makes such data."""
 
+import errno
 import os
 import pickle
+import re
 import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -21,6 +25,9 @@ from scripttools import (
     run_script,
     wandb_history,
 )
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.summary.writer.record_writer import RecordWriter
+from transformers import DecisionTransformerModel
 from transformers.utils import logging as transformers_logging
 
 import decision_transformer_eval
@@ -31,6 +38,8 @@ from decision_transformer_train import (
     flatten_dataset,
     learning_rate_at,
     make_model,
+    rate_text,
+    resolve_precision,
     returns_to_go,
     sample_windows,
 )
@@ -305,6 +314,7 @@ def test_the_trained_folder_loads_in_the_evaluation_script(trained, hopper_data)
     np.testing.assert_allclose(model.config.state_std, data["state_std"], rtol=1e-6)
     assert model.config.context == 5 and model.config.return_scale == 1000.0
     assert "context 5," in result.stdout
+    assert not list(Path(run_dir).glob("*.partial"))  # saved into model.partial, renamed
 
 
 def write(tmp_path, trajectories, name="data.pkl"):
@@ -479,3 +489,134 @@ def test_a_hub_dataset_comes_from_the_cache_without_the_network(trained, tmp_pat
                             "--total-updates", "10", "--eval-episodes", "1")  # fmt: skip
     assert result.summary["updates"] == 10
     assert f"dataset {Args.dataset}: 4 trajectories, 133 steps" in result.stdout
+
+
+def hyperparameters_text(run_dir) -> str:
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"tensors": 0})
+    accumulator.Reload()
+    (event,) = accumulator.Tensors("hyperparameters/text_summary")
+    return event.tensor_proto.string_val[0].decode()
+
+
+@pytest.mark.parametrize(
+    ("capabilities", "precision", "reason"),
+    [
+        ({"avx2": True, "avx512_f": True}, "fp32", "auto: this CPU has no native bf16"),
+        ({"avx2": True, "amx_bf16": True, "avx512_bf16": True}, "bf16", "AMX-BF16, AVX512-BF16"),
+        ({"avx512_bf16": True}, "bf16", "auto: this CPU has native bf16 (AVX512-BF16)"),
+    ],
+    ids=["avx2", "amx", "avx512-bf16"],
+)
+def test_auto_precision_is_bf16_only_with_native_bf16(monkeypatch, capabilities, precision, reason):
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
+    chosen, why = resolve_precision("auto", torch.device("cpu"))
+    assert chosen == precision and reason in why, why
+    # asked for, it is given, with a word where it will be slow
+    assert resolve_precision("fp32", torch.device("cpu")) == ("fp32", "--precision fp32")
+    chosen, why = resolve_precision("bf16", torch.device("cpu"))
+    assert chosen == "bf16" and ("slow" in why) == (precision == "fp32"), why
+
+
+def test_the_run_says_its_precision_and_why(trained, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx2": True})
+    result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
+                            *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
+                            "--no-save-model")  # fmt: skip
+    first_line = result.stdout.splitlines()[0]
+    assert "precision fp32 (auto: this CPU has no native bf16 (AMX-BF16" in first_line
+    text = hyperparameters_text(result.summary["run_dir"])
+    assert "|precision|fp32 (auto: this CPU has no native bf16" in text
+
+
+def test_rate_text_reads_at_every_speed():
+    assert rate_text(187, 100.0) == "updates/s=1.9"
+    assert rate_text(1234, 10.0) == "updates/s=123"
+    assert rate_text(90, 574.0) == "s/update=6.4"  # was SPS=0
+    assert rate_text(1, 0.5) == "updates/s=2.0"
+
+
+def test_a_slow_run_prints_a_readable_rate(trained, tmp_path, monkeypatch):
+    """A clock running 10,000 times fast makes every update take seconds: the progress line
+    gives seconds per update, where an integer of updates per second printed 0."""
+    real = time.perf_counter
+    monkeypatch.setattr(time, "perf_counter", lambda: 10_000 * real())
+    result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
+                            *TINY, *TINY_EVAL, "--total-updates", "3", "--eval-episodes", "1",
+                            "--no-save-model")  # fmt: skip
+    monkeypatch.undo()
+    progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    assert len(progress) == 3, result.stdout
+    seconds = [float(re.search(r" s/update=(\d+\.?\d*)$", line)[1]) for line in progress]
+    assert all(value > 0 for value in seconds), progress
+    (*_, (step, sps)) = read_scalars(result.summary["run_dir"])["charts/SPS"]
+    assert step == 3 and 1 / sps == pytest.approx(seconds[-1], rel=0.05)
+
+
+def broken_save(exception):
+    """A save_pretrained that writes the config, then fails as a kill or a full disk would."""
+
+    def save_pretrained(self, folder, **kwargs):
+        os.makedirs(folder, exist_ok=True)
+        self.config.save_pretrained(folder)
+        (Path(folder) / "model.safetensors").write_bytes(b"half a file")
+        raise exception
+
+    return save_pretrained
+
+
+def test_an_interrupt_inside_the_save_leaves_no_model_folder(trained, tmp_path, monkeypatch):
+    monkeypatch.setattr(DecisionTransformerModel, "save_pretrained",
+                        broken_save(KeyboardInterrupt()))  # fmt: skip
+    result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
+                            *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
+                            check=False)  # fmt: skip
+    assert result.returncode == 130, result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert result.stderr.strip() == (
+        f"interrupted at update=2: {run_dir} keeps the logs written so far"
+    )  # the save was tried again at the interrupt, and cut off again: no model
+    assert [path.name for path in run_dir.iterdir()] == [
+        path.name for path in run_dir.glob("events.out.tfevents.*")
+    ]
+    assert read_scalars(run_dir)["losses/action_mse"]
+
+
+def test_a_full_disk_at_the_save_is_one_line_and_no_folder(trained, tmp_path, monkeypatch):
+    full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(DecisionTransformerModel, "save_pretrained", broken_save(full))
+    result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
+                            *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
+                            check=False)  # fmt: skip
+    (run_dir,) = tmp_path.iterdir()
+    assert_user_error(result, f"no space left on the device to write {run_dir / 'model'}: ",
+                      "MB free, about", "MB needed")  # fmt: skip
+    assert not (run_dir / "model").exists() and not (run_dir / "model.partial").exists()
+    assert read_scalars(run_dir)["losses/action_mse"]  # what was written reads
+
+
+def test_a_full_disk_under_the_event_file_is_one_line(trained, tmp_path, monkeypatch):
+    """The disk fills after 30 records: the next one is written in part, then ENOSPC in
+    TensorBoard's writer thread. One line names the event file; the records before read."""
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)  # the script sets its own
+    write, records = RecordWriter.write, []
+
+    def write_until_full(self, data):
+        if len(records) >= 30:
+            self._writer.write(b"\x20\x00\x00")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        records.append(data)
+        write(self, data)
+
+    monkeypatch.setattr(RecordWriter, "write", write_until_full)
+    result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
+                            *TINY, *TINY_EVAL, "--total-updates", "200", "--eval-interval", "0",
+                            "--eval-episodes", "1", check=False)  # fmt: skip
+    monkeypatch.undo()
+    (run_dir,) = tmp_path.iterdir()
+    (event_file,) = run_dir.glob("events.out.tfevents.*")
+    assert_user_error(result, f"no space left on the device to write {event_file}: ",
+                      "MB free, about")  # fmt: skip
+    assert "Exception in thread" not in result.stderr
+    assert not (run_dir / "model").exists()
+    logged = read_scalars(run_dir)["losses/action_mse"]
+    assert 1 <= len(logged) < 20
