@@ -771,7 +771,11 @@ def no_space_left(path, needed_bytes):
 
 
 def is_disk_full(error):
-    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+    """ENOSPC or a quota, as an OSError or as safetensors' Rust I/O error (its message only)."""
+    full = (errno.ENOSPC, errno.EDQUOT)
+    if isinstance(error, OSError):
+        return error.errno in full
+    return any(f"(os error {number})" in str(error) for number in full)
 
 
 def held_writes(writer, space_needed):

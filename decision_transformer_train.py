@@ -345,7 +345,11 @@ def no_space_left(path: str, needed_bytes: float) -> SystemExit:
 
 
 def is_disk_full(error: BaseException) -> bool:
-    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+    """ENOSPC or a quota, as an OSError or as safetensors' Rust I/O error (its message only)."""
+    full = (errno.ENOSPC, errno.EDQUOT)
+    if isinstance(error, OSError):
+        return error.errno in full
+    return any(f"(os error {number})" in str(error) for number in full)
 
 
 def model_bytes(model: torch.nn.Module) -> int:

@@ -4,9 +4,11 @@ The plain recipe is the Decision Transformer paper's Gym training loop as its co
 Hugging Face example write it: each batch built window by window in Python (`get_batch`, with a
 Python-loop discounted cumsum per window), left-padded with the paper's values, the model's own
 forward in fp32, AdamW. The script's recipe: windows gathered from arrays prepared once
-(`sample_windows`), bf16 autocast, fused AdamW, and GPT-2's own attention matmuls in place
-of PyTorch's scaled-dot-product attention (slower here under bf16). Rows in between show what
-each piece gives.
+(`sample_windows`), fused AdamW, GPT-2's own attention matmuls in place of PyTorch's
+scaled-dot-product attention, and bf16 autocast where the CPU multiplies bf16 natively
+(`--precision auto`: AMX-BF16 or AVX512-BF16; on an AVX2-only CPU bf16 is emulated, 12x
+slower than fp32, and the last row is fp32). Rows in between show what each piece gives;
+`--no-bf16-rows` leaves out the bf16 rows, which take hours where bf16 is emulated.
 
 Every variant starts from the same initial weights and trains on the same data at the same
 batch size and thread count; the variants take turns, a block of updates each, so that a
@@ -20,6 +22,7 @@ so that the loss has moved by then: over the recipe's 10,000 warmup updates it b
 
 import os
 import pickle
+import platform
 import random
 import sys
 import time
@@ -48,6 +51,8 @@ class Args:
     """the learning rate's warmup (the recipe's 10,000 would leave the loss where it started)"""
     seed: int = 0
     """seed of the initial weights, the windows and the synthetic data"""
+    bf16_rows: bool = True
+    """run the rows with bf16 autocast even where this CPU emulates bf16 (hours there)"""
 
 
 def discount_cumsum(x, gamma):
@@ -125,6 +130,8 @@ if __name__ == "__main__":
     def script_batch(rng):
         return dtt.sample_windows(data, recipe.batch_size, recipe.context, rng)
 
+    precision, why = dtt.resolve_precision("auto", torch.device("cpu"))
+    script_row = f"decision_transformer_train.py ({precision}, {why})"
     # name: (batches, bf16 autocast, fused AdamW, attention)
     variants = {
         "plain recipe (paper's get_batch, fp32, AdamW, SDPA)": (paper_batch, False, False, "sdpa"),
@@ -132,8 +139,10 @@ if __name__ == "__main__":
         "+ sample_windows, fused AdamW": (script_batch, False, True, "sdpa"),
         "+ sample_windows, fused AdamW, eager attention": (script_batch, False, True, "eager"),
         "+ sample_windows, fused AdamW, bf16 autocast": (script_batch, True, True, "sdpa"),
-        "decision_transformer_train.py (all four)": (script_batch, True, True, "eager"),
+        script_row: (script_batch, precision == "bf16", True, "eager"),
     }
+    if not args.bf16_rows:
+        variants = {name: row for name, row in variants.items() if not row[1] or name == script_row}
     state = {}
     for name, (_, _, fused, attention) in variants.items():
         recipe.attn_implementation = attention
@@ -171,6 +180,10 @@ if __name__ == "__main__":
             if s["done"] < args.updates + 3:
                 s["speeds"].append(run_block(name, min(args.block, args.updates + 3 - s["done"])))
 
+    cpu = torch.cpu.get_capabilities().get("cpu_name") or platform.processor()
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    print(f"{when}, {cpu} ({torch.backends.cpu.get_cpu_capability()}), load "
+          f"{os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"{len(trajectories)} trajectories, batch {recipe.batch_size}, K {recipe.context}, "
           f"{args.updates} updates per variant, {args.threads} thread(s), torch "
           f"{torch.__version__}")  # fmt: skip

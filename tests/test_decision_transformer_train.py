@@ -17,6 +17,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from safetensors import SafetensorError
 from scripttools import (
     assert_user_error,
     interrupt_script,
@@ -581,8 +582,18 @@ def test_an_interrupt_inside_the_save_leaves_no_model_folder(trained, tmp_path, 
     assert read_scalars(run_dir)["losses/action_mse"]
 
 
-def test_a_full_disk_at_the_save_is_one_line_and_no_folder(trained, tmp_path, monkeypatch):
-    full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+@pytest.mark.parametrize(
+    "full",
+    [
+        OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)),
+        # what safetensors raised on a real full tmpfs: its Rust I/O error, no OSError
+        SafetensorError(
+            "Error while serializing: I/O error: No space left on device (os error 28)"
+        ),
+    ],
+    ids=["OSError", "SafetensorError"],
+)
+def test_a_full_disk_at_the_save_is_one_line_and_no_folder(trained, tmp_path, monkeypatch, full):
     monkeypatch.setattr(DecisionTransformerModel, "save_pretrained", broken_save(full))
     result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
                             *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
