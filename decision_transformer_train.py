@@ -97,7 +97,7 @@ class Args:
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     """bf16 autocast or plain fp32; auto: bf16 where the device has bf16 matmuls, else fp32"""
     attn_implementation: Literal["eager", "sdpa"] = "eager"
-    """attention: GPT-2's own matmuls (faster here under bf16) or torch's scaled_dot_product"""
+    """attention: GPT-2's own matmuls (faster on every CPU tried) or torch's scaled_dot_product"""
     threads: int = 1
     """torch's CPU threads (more help an idle many-core CPU, and slow a shared one down)"""
     target_return: tuple[float, ...] = (3600.0, 1800.0)

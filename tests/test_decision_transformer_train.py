@@ -403,6 +403,7 @@ def test_unreachable_hub_dataset_is_one_error_line(monkeypatch):
         (["--exp-name", "a/b"], "--exp-name must be one plain folder name"),
         (["--eval-interval", "-5"], "--eval-interval must be >= 0"),
         (["--env-id", "Walker2d-v5"], "--env-id must be a Hopper version"),
+        (["--threads", "0"], "--threads must be at least 1"),
     ],
 )
 def test_bad_arguments_are_one_error_line(argv, message):
