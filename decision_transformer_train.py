@@ -639,19 +639,26 @@ if __name__ == "__main__":
 
             report = 10 * update // args.total_updates > 10 * reported // args.total_updates
             evaluate_now = args.eval_interval and update % args.eval_interval == 0
-            overdue = time.perf_counter() - last_print >= 30.0  # a slow run's 100 updates take long
-            if update % LOG_EVERY == 0 or report or evaluate_now or overdue:
+            # A slow run's 100 updates take long: it prints every 30 s too, but logs only at
+            # the fixed steps, so the logged numbers are the same on a fast machine and a slow.
+            overdue = time.perf_counter() - last_print >= 30.0
+            log_now = update % LOG_EVERY == 0 or report or evaluate_now
+            if log_now or overdue:
                 train_seconds += time.perf_counter() - started
-                action_loss = loss_sum.item() / losses_summed
-                loss_sum, losses_summed = torch.zeros(()), 0
-                writer.add_scalar("losses/action_mse", action_loss, update)
-                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], update)
-                writer.add_scalar("charts/SPS", update / train_seconds, update)  # updates/s
+                mean_loss = loss_sum.item() / losses_summed
+                if log_now:
+                    action_loss = mean_loss
+                    loss_sum, losses_summed = torch.zeros(()), 0
+                    writer.add_scalar("losses/action_mse", action_loss, update)
+                    writer.add_scalar(
+                        "charts/learning_rate", optimizer.param_groups[0]["lr"], update
+                    )
+                    writer.add_scalar("charts/SPS", update / train_seconds, update)  # updates/s
                 if report or overdue:
                     reported, last_print = update, time.perf_counter()
                     print(
                         f"[{100 * update / args.total_updates:3.0f}%] update={update} "
-                        f"action_mse={action_loss:.4f} {rate_text(update, train_seconds)}"
+                        f"action_mse={mean_loss:.4f} {rate_text(update, train_seconds)}"
                     )
                 if evaluate_now and update < args.total_updates:
                     results = evaluate(update)
@@ -659,7 +666,8 @@ if __name__ == "__main__":
                         f"closed loop at update {update}: "
                         + ", ".join(f"target {t:g} -> {r.mean():.1f}" for t, r in results.items())
                     )
-                writer.add_scalar("charts/train_seconds", train_seconds, update)
+                if log_now:
+                    writer.add_scalar("charts/train_seconds", train_seconds, update)
                 started = time.perf_counter()
 
         # Evaluation: the closed loop at every target, the first one's episodes as eval/*.

@@ -537,21 +537,24 @@ def test_rate_text_reads_at_every_speed():
     assert rate_text(1, 0.5) == "updates/s=2.0"
 
 
-def test_a_slow_run_prints_a_readable_rate(trained, tmp_path, monkeypatch):
-    """A clock running 10,000 times fast makes every update take seconds: the progress line
-    gives seconds per update, where an integer of updates per second printed 0."""
+def test_a_slow_run_prints_a_readable_rate_and_logs_as_a_fast_one(trained, tmp_path, monkeypatch):
+    """A clock running 100,000 times fast makes every update take a minute or more: each one
+    prints a line (30 s passed), in seconds per update where an integer of updates per second
+    printed 0; the logged steps stay those of a fast run (each tenth of the budget)."""
     real = time.perf_counter
-    monkeypatch.setattr(time, "perf_counter", lambda: 10_000 * real())
+    monkeypatch.setattr(time, "perf_counter", lambda: 100_000 * real())
     result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
-                            *TINY, *TINY_EVAL, "--total-updates", "3", "--eval-episodes", "1",
+                            *TINY, *TINY_EVAL, "--total-updates", "20", "--eval-episodes", "1",
                             "--no-save-model")  # fmt: skip
     monkeypatch.undo()
     progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
-    assert len(progress) == 3, result.stdout
+    assert [int(line.split("update=")[1].split()[0]) for line in progress] == list(range(1, 21))
     seconds = [float(re.search(r" s/update=(\d+\.?\d*)$", line)[1]) for line in progress]
-    assert all(value > 0 for value in seconds), progress
-    (*_, (step, sps)) = read_scalars(result.summary["run_dir"])["charts/SPS"]
-    assert step == 3 and 1 / sps == pytest.approx(seconds[-1], rel=0.05)
+    assert all(value >= 30 for value in seconds), progress
+    scalars = read_scalars(result.summary["run_dir"])
+    assert [step for step, _ in scalars["losses/action_mse"]] == list(range(2, 21, 2))
+    step, sps = scalars["charts/SPS"][-1]
+    assert step == 20 and 1 / sps == pytest.approx(seconds[-1], rel=0.05)
 
 
 def broken_save(exception):
