@@ -95,7 +95,7 @@ class Args:
     max_episode_steps: int = 1000
     """the env's time limit in the closed loop; later timesteps share the last embedding"""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
-    """bf16 autocast or plain fp32; auto: bf16 where the device has bf16 matmuls, else fp32"""
+    """bf16 autocast or plain fp32; auto: bf16 where bf16 matmuls are native, else fp32"""
     attn_implementation: Literal["eager", "sdpa"] = "eager"
     """attention: GPT-2's own matmuls (faster on every CPU tried) or torch's scaled_dot_product"""
     threads: int = 1
