@@ -105,6 +105,8 @@ class Args:
     """closed loop: return(s) to condition on; several values sweep them"""
     max_episode_steps: int = 1000
     """closed loop: time limit of an episode"""
+    threads: int = 1
+    """torch's CPU threads (more help an idle many-core CPU, and slow a shared one down)"""
     runs_dir: str = "runs"
     """folder that holds the run folders"""
 
@@ -161,6 +163,7 @@ def check_args(args):
             (not args.target_return, "--target-return needs at least one value"),
             (args.max_episode_steps < 1, "--max-episode-steps must be at least 1"),
             (args.video_episodes < 1, "--video-episodes must be at least 1"),
+            (args.threads < 1, "--threads must be at least 1"),
             (args.capture_video and not args.closed_loop,
              "--capture-video records closed-loop episodes: add --closed-loop"),
         ]
@@ -855,6 +858,8 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    # Two threads on two busy cores made the open loop 4x slower, the closed loop 20x.
+    torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     model = load_model(args.model, args.cache_dir).to(device).eval()

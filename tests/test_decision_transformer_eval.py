@@ -382,6 +382,7 @@ BAD_ARGS = [
     (["--env-id", "CartPole-v1"], "--env-id must be a Hopper version, got CartPole-v1"),
     (["--closed-loop", "--capture-video", "--video-episodes", "0"], "--video-episodes must be"),
     (["--capture-video"], "--capture-video records closed-loop episodes: add --closed-loop"),
+    (["--threads", "0"], "--threads must be at least 1"),
 ]
 
 
