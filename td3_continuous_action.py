@@ -1,0 +1,555 @@
+"""TD3 (Fujimoto et al. 2018): dqn.py for continuous actions, on MuJoCo's Hopper by default.
+
+No argmax over a continuous action: a deterministic actor mu(s) is trained to climb the
+critic, maximising Q(s, mu(s)) through it, and explores with Gaussian noise on its action. Its
+three fixes of DDPG's overestimation: twin critics, the target taking the smaller of their two
+values (clipped double Q-learning); clipped noise on the target action (target policy
+smoothing: a sharp peak of Q is not a target); the actor and the targets updated only every
+`policy_frequency` critic updates. The replay buffer and Polyak targets are DQN's. Both
+critics are one module, their weights stacked (2, in, out): one batched matmul per layer.
+"""
+
+import copy
+import math
+import os
+import random
+import re
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from importlib.util import find_spec
+from typing import Annotated
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, use CUDA when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "single-file-rl"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of greedy episodes (check out the `videos` folder of the run)"""
+    video_episodes: int = 3
+    """how many greedy episodes to record with --capture-video"""
+    env_id: str = "Hopper-v5"
+    """the id of the environment (bounded Box actions, Box observations)"""
+    total_episodes: int | None = None
+    """training episodes (the run ends with whichever budget runs out first)"""
+    total_timesteps: int | None = 1_000_000
+    """training environment steps (the run ends with whichever budget runs out first)"""
+    learning_rate: float = 3e-4
+    """the learning rate of the Adam optimizers (actor and critics)"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    tau: float = 0.005
+    """the target network update rate (1: a hard copy)"""
+    batch_size: int = 256
+    """the batch size of samples from the replay memory"""
+    policy_noise: float = 0.2
+    """the std of the noise on the target action (target policy smoothing), times the scale"""
+    exploration_noise: float = 0.1
+    """the std of the Gaussian noise on the actor's action while training, times the scale"""
+    learning_starts: int = 25_000
+    """timestep to start learning (uniform random actions before it)"""
+    policy_frequency: int = 2
+    """critic updates per update of the actor and of the target networks (delayed updates)"""
+    noise_clip: float = 0.5
+    """the target action's noise is clipped to +-noise_clip (before scaling to the bounds)"""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """units in each hidden layer of the actor and of each critic"""
+    max_episode_steps: Annotated[
+        int | None,
+        tyro.conf.arg(help_behavior_hint="(default: the env's limit; 1000 where it has none)"),
+    ] = None
+    """episode cap"""
+    eval_episodes: int = 10
+    """number of greedy evaluation episodes after training"""
+    eval_interval: int = 0
+    """run a short greedy evaluation every this many environment steps (0: only after training)"""
+    interval_eval_episodes: int = 10
+    """episodes in each of those short greedy evaluations"""
+    save_model: bool = False
+    """whether to save the actor's and the critics' state_dict (agent.pt) into the run folder"""
+    load_model: str | None = None
+    """path of a saved agent.pt to evaluate, instead of training"""
+    runs_dir: str = "runs"
+    """the folder that holds the run folders"""
+
+
+def check_args(args: Args) -> None:
+    """One line for every flag value that would fail later, or fail silently."""
+    counts_from_zero = ("--seed", "--eval-interval", "--learning-starts")  # other ints: from 1
+    problems = []
+    for name, value in vars(args).items():
+        flag = f"--{name.replace('_', '-')}"
+        if isinstance(value, float) and not math.isfinite(value):
+            problems.append(f"{flag} must be a finite number")
+        elif type(value) is int and value < 1 and flag not in counts_from_zero:
+            problems.append(f"{flag} must be at least 1")
+    plain_name = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.exp_name)
+    checks = {
+        "--seed must be in [0, 2**32 - 1]": not 0 <= args.seed < 2**32,
+        "--track needs wandb: pip install wandb": args.track and not find_spec("wandb"),
+        '--exp-name must be one plain folder name (letters, digits, . _ -, no "__")': (
+            not plain_name or "__" in args.exp_name
+        ),
+        "set --total-episodes or --total-timesteps": not (
+            args.total_episodes or args.total_timesteps
+        ),
+        "--eval-interval must be >= 0": args.eval_interval < 0,
+        "--learning-rate must be > 0": args.learning_rate <= 0,
+        "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
+        "--tau must be in (0, 1]": not 0 < args.tau <= 1,
+        "--policy-noise must be >= 0": args.policy_noise < 0,
+        "--exploration-noise must be >= 0": args.exploration_noise < 0,
+        "--noise-clip must be >= 0": args.noise_clip < 0,
+        f"--batch-size {args.batch_size} is above --buffer-size {args.buffer_size}": (
+            args.batch_size > args.buffer_size
+        ),
+        f"--batch-size {args.batch_size} is above --learning-starts {args.learning_starts}: "
+        "the first minibatches would repeat a few transitions": (
+            args.batch_size > args.learning_starts
+        ),
+        f"--learning-starts {args.learning_starts} is not below --total-timesteps "
+        f"{args.total_timesteps}: the run would never train": (
+            args.learning_starts >= (args.total_timesteps or math.inf)
+        ),
+        "--hidden-sizes needs at least one layer, each of at least 1 unit": (
+            not args.hidden_sizes or min(args.hidden_sizes) < 1
+        ),
+        f"--load-model: no such file {args.load_model}": (
+            args.load_model is not None and not os.path.isfile(args.load_model)
+        ),
+    }
+    if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
+        problems += [message for message, bad in checks.items() if bad]
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def make_env(env_id: str, max_episode_steps: int | None, render_mode=None) -> gym.Env:
+    spaces = {"observations": gym.spaces.Box, "actions": gym.spaces.Box}
+    env = envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode, **spaces)
+    if not env.action_space.is_bounded():  # the actor's tanh is scaled to the bounds
+        raise SystemExit(f"error: this script needs bounded Box actions; {env_id}'s are unbounded")
+    return env
+
+
+def mlp(in_features: int, hidden_sizes: tuple[int, ...], out_features: int) -> nn.Sequential:
+    layers = []
+    for size in hidden_sizes:
+        layers += [nn.Linear(in_features, size), nn.ReLU()]
+        in_features = size
+    return nn.Sequential(*layers, nn.Linear(in_features, out_features))
+
+
+class Actor(nn.Module):
+    """mu(s): the network's tanh output scaled from [-1, 1] to the action bounds."""
+
+    def __init__(self, obs_space: gym.Space, action_space: gym.Space, hidden_sizes):
+        super().__init__()
+        self.network = mlp(int(np.prod(obs_space.shape)), hidden_sizes, action_space.shape[0])
+        high, low = (
+            torch.as_tensor(b, dtype=torch.float32) for b in (action_space.high, action_space.low)
+        )
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.network(obs.float())) * self.action_scale + self.action_bias
+
+
+class TwinCritic(nn.Module):
+    """Two Q(s, a) networks as one: each layer's weights stacked (2, in, out), so both critics
+    take one batched matmul (baddbmm) a layer instead of two small ones. Each is initialised
+    as nn.Linear would be, uniform in +-1/sqrt(in)."""
+
+    def __init__(self, obs_space: gym.Space, action_space: gym.Space, hidden_sizes):
+        super().__init__()
+        sizes = [int(np.prod(obs_space.shape)) + action_space.shape[0], *hidden_sizes, 1]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1 / math.sqrt(fan_in)
+            self.weights.append(
+                nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound))
+            )
+            self.biases.append(nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, critics: int = 2) -> torch.Tensor:
+        """Q_1(s, a) and Q_2(s, a) as a (2, batch) tensor; (1, batch) with critics=1."""
+        x = torch.cat([obs.float(), actions], dim=-1).expand(critics, -1, -1)
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(bias[:critics], x, weight[:critics])
+            x = x if i == last else F.relu(x)
+        return x.squeeze(-1)
+
+
+def budget_spent(episodes: int, steps: int, args: Args) -> float:
+    """The fraction of the run done, in whichever budget (episodes or steps) ends it first."""
+    return max(
+        episodes / (args.total_episodes or math.inf), steps / (args.total_timesteps or math.inf)
+    )
+
+
+def logs_episode(episode: int) -> bool:
+    """Whether to log the `episode`-th episode: each up to 10,000, then every 10th up to 100,000,
+    every 100th up to a million, ...: 9,000 points a decade, so a long run's log stays small."""
+    return episode % 10 ** max(0, len(str(episode)) - 4) == 0
+
+
+def sampling_rng(seed: int) -> np.random.Generator:
+    """The replay buffer's own random stream: a child of `seed`, independent of the env's.
+
+    Seeded with the same number, NumPy generators draw the same numbers as the env's
+    `np_random`: the minibatches would be correlated with the wind the agent met.
+    """
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+
+
+class ReplayBuffer:
+    """The last `buffer_size` transitions in preallocated NumPy arrays, overwritten in a ring."""
+
+    def __init__(self, buffer_size: int, obs_space: gym.Space, action_space: gym.Space):
+        self.obs = np.zeros((buffer_size, *obs_space.shape), dtype=np.float32)
+        self.next_obs = np.zeros_like(self.obs)
+        self.actions = np.zeros((buffer_size, *action_space.shape), dtype=np.float32)
+        self.rewards = np.zeros(buffer_size, dtype=np.float32)
+        # terminated, not done: a time-limit truncation must still bootstrap (see td_target)
+        self.terminations = np.zeros(buffer_size, dtype=bool)
+        self.position, self.size = 0, 0
+
+    def add(self, obs, action: np.ndarray, reward: float, next_obs, terminated: bool) -> None:
+        i = self.position
+        self.obs[i], self.actions[i], self.rewards[i] = obs, action, reward
+        self.next_obs[i], self.terminations[i] = next_obs, terminated
+        self.position = (i + 1) % len(self.obs)
+        self.size = min(self.size + 1, len(self.obs))
+
+    def sample(self, rng: np.random.Generator, num_batches: int, batch_size: int) -> dict:
+        """`num_batches` minibatches drawn uniformly with replacement, as arrays of shape
+        (num_batches, batch_size, ...): one fancy index per field, no Python loop per sample."""
+        indices = rng.integers(self.size, size=(num_batches, batch_size))
+        return {
+            "obs": self.obs[indices],
+            "actions": self.actions[indices],
+            "rewards": self.rewards[indices],
+            "next_obs": self.next_obs[indices],
+            "terminations": self.terminations[indices],
+        }
+
+
+def td_target(rewards, next_values, terminations, gamma: float) -> torch.Tensor:
+    # Past a terminal state nothing follows, so the target is r alone. A truncated step was
+    # cut off by the time limit, not by the MDP, so it still bootstraps.
+    return torch.where(terminations, rewards, rewards + gamma * next_values)
+
+
+def smoothed_target_actions(target_actor: Actor, next_obs, args: Args) -> torch.Tensor:
+    """mu_target(s') plus Gaussian noise clipped to +-noise_clip, both in units of the action
+    scale, the sum clipped to the bounds: a sharp, narrow peak of Q makes no target."""
+    actions = target_actor(next_obs)
+    noise = (torch.randn_like(actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+    scale, bias = target_actor.action_scale, target_actor.action_bias
+    return (actions + noise * scale).clamp(bias - scale, bias + scale)
+
+
+def td3_update(agent, target_agent, optimizers: dict, batch: dict, step: int, args: Args) -> dict:
+    """One critic step on a minibatch of tensors and, every `policy_frequency` steps, one actor
+    step and the targets' Polyak step; returns the losses and the mean Q(s, a) of each critic."""
+    with torch.no_grad():  # the target is a regression label: no gradient flows into it
+        next_actions = smoothed_target_actions(target_agent["actor"], batch["next_obs"], args)
+        # clipped double Q-learning: the smaller critic's value, against overestimation
+        next_values = target_agent["critic"](batch["next_obs"], next_actions).min(dim=0).values
+        targets = td_target(batch["rewards"], next_values, batch["terminations"], args.gamma)
+    q_values = agent["critic"](batch["obs"], batch["actions"])
+    qf_losses = ((q_values - targets) ** 2).mean(dim=1)  # each critic's own MSE
+    optimizers["critic"].zero_grad()
+    qf_losses.sum().backward()
+    optimizers["critic"].step()
+    q_means, qf_losses = q_values.detach().mean(dim=1), qf_losses.detach()
+    losses = {"losses/qf1_values": q_means[0], "losses/qf2_values": q_means[1]}
+    losses |= {"losses/qf1_loss": qf_losses[0], "losses/qf2_loss": qf_losses[1]}
+    losses["losses/qf_loss"] = qf_losses.mean()
+    if step % args.policy_frequency == 0:  # delayed: the actor climbs a critic that has settled
+        agent["critic"].requires_grad_(False)  # the actor's loss moves the actor alone
+        actor_loss = -agent["critic"](batch["obs"], agent["actor"](batch["obs"]), 1).mean()
+        optimizers["actor"].zero_grad()
+        actor_loss.backward()
+        optimizers["actor"].step()
+        agent["critic"].requires_grad_(True)
+        losses["losses/actor_loss"] = actor_loss.detach()
+        update_target(target_agent, agent, args.tau)
+    return losses
+
+
+def update_target(target_network: nn.Module, network: nn.Module, tau: float) -> None:
+    """Polyak averaging, target <- tau * online + (1 - tau) * target; tau = 1 copies exactly.
+    One fused lerp over every tensor: no Python loop per parameter."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target_network.parameters()), list(network.parameters()), tau)
+
+
+def run_episode(env: gym.Env, agent, target_agent, optimizers, buffer, rng, global_step, args):
+    """One training episode, cut where the step budget ends: uniform random actions until
+    learning starts, then the actor's plus Gaussian noise, into the replay buffer, each step
+    followed by its update. Returns the episode's return, length and the last update's losses
+    (None before learning starts)."""
+    actor, device = agent["actor"], next(agent.parameters()).device
+    noise_std = args.exploration_noise * actor.action_scale.cpu().numpy()
+    low, high = env.action_space.low, env.action_space.high
+    last_step = args.total_timesteps or math.inf
+    obs, _ = env.reset()  # one env, reset here: no vector-env autoreset step enters the buffer
+    episode_return, length, losses, done = 0.0, 0, None, False
+    while not done and global_step < last_step:
+        global_step += 1
+        if global_step <= args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            action = greedy_action(actor, obs, device) + rng.normal(0.0, noise_std)
+            action = np.clip(action, low, high)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, terminated)
+        if global_step > args.learning_starts:
+            sampled = buffer.sample(rng, 1, args.batch_size)
+            batch = {k: torch.as_tensor(v[0], device=device) for k, v in sampled.items()}
+            update = td3_update(agent, target_agent, optimizers, batch, global_step, args)
+            losses = {**(losses or {}), **update}  # the actor's loss of its last update too
+        episode_return, length = episode_return + reward, length + 1
+        obs, done = next_obs, terminated or truncated
+    return episode_return, length, losses
+
+
+def greedy_action(actor: Actor, obs, device: torch.device) -> np.ndarray:
+    with torch.inference_mode():
+        return actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+
+
+def save_model(agent: nn.Module, path: str) -> None:
+    """The state dict written whole or not at all: to a file beside `path`, then renamed over
+    it. A full disk (or any write error) is one error line and leaves no partial file."""
+    try:
+        with open(path + ".partial", "wb") as f:
+            torch.save(agent.state_dict(), f)
+        os.replace(path + ".partial", path)
+    except (OSError, RuntimeError) as error:  # torch's writer reports ENOSPC as RuntimeError
+        if os.path.exists(path + ".partial"):
+            os.remove(path + ".partial")
+        reason = getattr(error, "strerror", None) or str(error).splitlines()[0]
+        raise SystemExit(f"error: cannot save {path}: {reason}") from None
+
+
+if __name__ == "__main__":
+    # Setup: flags, environments, seeds, the run folder and its logs.
+    args = tyro.cli(Args)
+    check_args(args)
+    torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.capture_video:  # MuJoCo reads it when first imported: render off-screen, no display
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    env = make_env(args.env_id, args.max_episode_steps)
+    eval_env = make_env(args.env_id, args.max_episode_steps)
+    if args.capture_video:
+        video_env = make_env(args.env_id, args.max_episode_steps, render_mode="rgb_array")
+        envs.check_can_record(video_env)
+    obs_space, action_space = env.observation_space, env.action_space
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)  # before the network: its initial weights are drawn from it
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    env.reset(seed=args.seed)
+    env.action_space.seed(args.seed)
+    rng = sampling_rng(args.seed)
+    agent = nn.ModuleDict(
+        {
+            "actor": Actor(obs_space, action_space, args.hidden_sizes),
+            "critic": TwinCritic(obs_space, action_space, args.hidden_sizes),
+        }
+    ).to(device)
+    if args.load_model is not None:
+        try:  # weights_only: unpickling arbitrary objects could run arbitrary code
+            state = torch.load(args.load_model, map_location=device, weights_only=True)
+            agent.load_state_dict(state)  # strict: every weight of this network, its shape
+        except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
+            detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
+            reason = (
+                detail[1].strip()
+                if isinstance(error, RuntimeError) and len(detail) > 1
+                else f"not a state dict saved with --save-model ({type(error).__name__})"
+            )
+            raise SystemExit(f"error: cannot load {args.load_model}: {reason}") from None
+        if not all(weight.isfinite().all() for weight in state.values()):
+            raise SystemExit(
+                f"error: cannot load {args.load_model}: it holds NaN or infinite weights"
+            )
+
+    def act(obs):  # the greedy policy, for the evaluations and the videos
+        return greedy_action(agent["actor"], obs, device)
+
+    # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
+    suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
+    while True:  # never reuse another run's folder: if this second's is taken, the next one
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{unix_time}{suffix}"
+        run_dir = os.path.join(args.runs_dir, run_name)
+        try:
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            unix_time += 1
+        except OSError as error:  # e.g. --runs-dir names a file
+            raise SystemExit(f"error: cannot create {run_dir}: {error.strerror}") from None
+    if args.track:
+        import wandb
+
+        # Not sync_tensorboard=True: it also copies each event file into the W&B folder inside
+        # the run folder, where its watcher finds the copy again, and so on, level after level.
+        wandb.tensorboard.patch(root_logdir=run_dir, save=False)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            config=vars(args),
+            name=run_name,
+            dir=run_dir,
+            save_code=True,
+        )
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+    # TensorBoard's add_scalar takes about 50 us, as long as dozens of steps here, so scalars
+    # wait in a list, written at each progress report and at least every 5 s of training;
+    # signals wait for the end of the writes (raised inside TensorBoard's queue, Ctrl-C can
+    # break or hang its writer thread).
+    scalars = []  # (tag, value, step)
+
+    def write_scalars():
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        for scalar in scalars:
+            writer.add_scalar(*scalar)
+        scalars.clear()
+        writer.flush()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+    episode, global_step, train_seconds = 0, 0, 0.0
+    # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        # Training: the loop over episodes; each step's update is in run_episode.
+        # The target networks: lagging copies of the actor and the critics that the TD targets
+        # are read from, so a gradient step does not move its own target.
+        target_agent = copy.deepcopy(agent)
+        # fused: one kernel for all parameters rather than one per tensor
+        optimizers = {
+            name: torch.optim.Adam(agent[name].parameters(), lr=args.learning_rate, fused=True)
+            for name in ("actor", "critic")
+        }
+        buffer = ReplayBuffer(args.buffer_size, obs_space, action_space)
+        recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
+        progress, reported_progress, evaluations = 0.0, 0.0, 0
+        started = last_print = time.perf_counter()
+        while args.load_model is None and progress < 1:
+            episode_return, length, losses = run_episode(
+                env, agent, target_agent, optimizers, buffer, rng, global_step, args
+            )
+            episode, global_step = episode + 1, global_step + length
+            recent_returns.append(episode_return)
+            if logs_episode(episode):  # each episode at the step at which it ended
+                scalars.append(("charts/episodic_return", episode_return, global_step))
+                scalars.append(("charts/episodic_length", length, global_step))
+                if losses is not None:
+                    scalars += [(tag, value.item(), global_step) for tag, value in losses.items()]
+
+            progress = budget_spent(episode, global_step, args)
+            report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
+            evaluate_now = args.eval_interval and global_step // args.eval_interval > evaluations
+            if report or evaluate_now or time.perf_counter() - started >= 5.0:
+                train_seconds += time.perf_counter() - started
+                sps = int(global_step / train_seconds)
+                scalars.append(("charts/SPS", sps, global_step))
+                if evaluate_now:
+                    evaluations = global_step // args.eval_interval
+                    greedy = envs.evaluate(
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
+                    )
+                    scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    scalars.append(("charts/train_seconds", train_seconds, global_step))
+                if report or time.perf_counter() - last_print >= 30.0:
+                    reported_progress, last_print = progress, time.perf_counter()
+                    print(
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"qf_loss={losses['losses/qf_loss'].item() if losses else math.nan:.3f} "
+                        f"SPS={sps}"
+                    )
+                write_scalars()
+                started = time.perf_counter()
+
+        # Evaluation: the greedy policy, the actor's action without noise.
+        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        for episode, episode_return in enumerate(evaluation["returns"]):
+            scalars.append(("eval/episodic_return", episode_return, episode))
+        summary = {"eval_mean_return": evaluation["mean_return"]}
+        if evaluation["success_rate"] is not None:
+            summary["eval_success_rate"] = evaluation["success_rate"]
+            scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        print(
+            f"greedy evaluation, {args.eval_episodes} episodes: mean return "
+            f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
+            f"mean length {evaluation['mean_length']:.1f}"
+        )
+        write_scalars()
+
+        if args.capture_video:
+            video_dir = os.path.join(run_dir, "videos")
+            paths = envs.record_episodes(
+                video_env, act, video_dir, args.video_episodes, args.seed + 10_000, writer
+            )
+            if args.track:
+                wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
+            print(f"{len(paths)} videos in {video_dir}")
+        if args.save_model:
+            save_model(agent, os.path.join(run_dir, "agent.pt"))
+            print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+
+    except KeyboardInterrupt:
+        write_scalars()
+        print(
+            f"interrupted at global_step={global_step}: {run_dir} keeps the logs written so far",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    env.close()
+    eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    summary.update(train_seconds=train_seconds, env_steps=global_step)
+    pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+    print("summary", *pairs, f"run_dir={run_dir}")
