@@ -1,0 +1,186 @@
+"""SAC: the tanh-squashed Gaussian's log-probability, the soft target, the delayed updates,
+alpha's tuning, and the script end to end on Pendulum."""
+
+import math
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+from scripttools import assert_user_error, read_scalars, run_in_process
+from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
+
+from sac_continuous_action import Actor, Args, TwinCritic, sac_update, squashed_gaussian
+
+OBS = gym.spaces.Box(-np.inf, np.inf, (3,))
+ACTIONS = gym.spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32))
+TINY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400", "--learning-starts", "100",
+        "--batch-size", "16", "--buffer-size", "1000", "--hidden-sizes", "8", "8",
+        "--eval-episodes", "2"]  # fmt: skip
+
+
+def test_the_squashed_gaussian_log_prob_is_torch_distributions():
+    torch.manual_seed(0)
+    mean, log_std = torch.randn(1000, 2) * 2, torch.rand(1000, 2) * 3 - 2
+    scale, bias = torch.tensor([2.0, 0.5]), torch.tensor([0.0, 0.5])
+    noise = torch.randn(1000, 2)
+    actions, log_probs = squashed_gaussian(mean, log_std, noise, scale, bias)
+    reference = TransformedDistribution(
+        Normal(mean, log_std.exp()), [TanhTransform(), AffineTransform(bias, scale)]
+    )
+    u = mean + log_std.exp() * noise
+    assert torch.allclose(actions, torch.tanh(u) * scale + bias)
+    assert (actions >= bias - scale).all() and (actions <= bias + scale).all()
+    # TanhTransform's inverse of an action rounded to +-1 is inf: compare where it is finite
+    inside = (torch.tanh(u).abs() < 0.999).all(-1)
+    expected = reference.log_prob(actions).sum(-1)
+    assert torch.allclose(log_probs[inside], expected[inside], atol=1e-3)
+    # far out in the tails the log density stays finite (the 1e-6 form would err by far more)
+    _, tail = squashed_gaussian(torch.tensor([[20.0]]), torch.tensor([[-5.0]]), torch.zeros(1, 1),
+                                torch.ones(1), torch.zeros(1))  # fmt: skip
+    normal = 5.0 - 0.5 * math.log(2 * math.pi)  # log N(u; u, e^-5)
+    assert tail.item() == pytest.approx(normal - 2 * (math.log(2) - 20.0), rel=1e-5)
+
+
+def test_the_actor_s_log_std_stays_within_its_bounds():
+    actor = Actor(OBS, ACTIONS, (4,))
+    with torch.no_grad():
+        actor.network[-1].bias.copy_(torch.tensor([0.0, 0.0, 100.0, -100.0]))
+    _, log_std = actor(torch.zeros(1, 3))
+    assert log_std.tolist() == [[2.0, -5.0]]
+
+
+def constant_critic(q1: float, q2: float) -> TwinCritic:
+    """Twin critics whose Q_1(s, a) is `q1` and Q_2(s, a) is `q2` everywhere."""
+    critic = TwinCritic(OBS, ACTIONS, (4,))
+    with torch.no_grad():
+        for parameter in critic.parameters():
+            parameter.zero_()
+        critic.biases[-1].copy_(torch.tensor([q1, q2]).view(2, 1, 1))
+    return critic
+
+
+def a_batch(size: int = 4) -> dict:
+    return {
+        "obs": torch.randn(size, 3),
+        "actions": torch.rand(size, 2),
+        "rewards": torch.arange(size, dtype=torch.float32),
+        "next_obs": torch.randn(size, 3),
+        "terminations": torch.tensor([False, True, False, True])[:size],
+    }
+
+
+def test_the_soft_target_takes_the_smaller_critic_less_alpha_log_pi_and_stops_at_termination():
+    torch.manual_seed(0)
+    actor = Actor(OBS, ACTIONS, (4,))
+    agent = nn.ModuleDict({"actor": actor, "critic": constant_critic(1.0, 2.0)})
+    target_agent = nn.ModuleDict({"critic": constant_critic(5.0, 3.0)})
+    optimizers = {name: torch.optim.SGD(agent[name].parameters(), lr=0.01) for name in agent}
+    batch, args = a_batch(), Args(gamma=0.5, policy_frequency=2, autotune=False)
+    log_alpha = torch.tensor(math.log(0.2))
+    torch.manual_seed(1)
+    losses = sac_update(agent, target_agent, optimizers, log_alpha, batch, 1, args)
+    torch.manual_seed(1)  # the same draw of a' ~ pi(.|s') as the update's
+    _, next_log_probs = actor.sample(batch["next_obs"])
+    soft_value = 3.0 - 0.2 * next_log_probs.detach().numpy()  # min(5, 3) - alpha log pi
+    rewards, terminations = batch["rewards"].numpy(), batch["terminations"].numpy()
+    targets = np.where(terminations, rewards, rewards + 0.5 * soft_value)
+    assert losses["losses/qf1_loss"].item() == pytest.approx(np.mean((1.0 - targets) ** 2))
+    assert losses["losses/qf2_loss"].item() == pytest.approx(np.mean((2.0 - targets) ** 2))
+    assert losses["losses/alpha"].item() == pytest.approx(0.2)
+    assert "losses/actor_loss" not in losses  # step 1: no actor update with frequency 2
+
+
+def test_actor_rounds_every_policy_frequency_steps_targets_every_target_network_frequency():
+    torch.manual_seed(0)
+    agent = nn.ModuleDict(
+        {"actor": Actor(OBS, ACTIONS, (8,)), "critic": TwinCritic(OBS, ACTIONS, (8,))}
+    )
+    target_agent = nn.ModuleDict({"critic": TwinCritic(OBS, ACTIONS, (8,))})
+    log_alpha = torch.tensor(0.0, requires_grad=True)
+    optimizers = {name: torch.optim.Adam(agent[name].parameters()) for name in agent}
+    optimizers["alpha"] = torch.optim.Adam([log_alpha], lr=0.1)
+    args = Args(policy_frequency=3, target_network_frequency=2, tau=0.5)
+    weight = next(agent["actor"].parameters())
+    targets_moved, alphas = [], []
+    for step in range(1, 10):
+        before = target_agent["critic"].weights[0].detach().clone()
+        losses = sac_update(agent, target_agent, optimizers, log_alpha, a_batch(), step, args)
+        targets_moved.append(not torch.equal(before, target_agent["critic"].weights[0]))
+        assert ("losses/actor_loss" in losses) == (step % 3 == 0)
+        # each round makes up for the critic steps it waited: as many actor steps
+        actor_steps = optimizers["actor"].state[weight].get("step", torch.tensor(0.0)).item()
+        assert actor_steps == 3 * (step // 3)
+        alphas.append(losses["losses/alpha"].item())
+    assert targets_moved == [step % 2 == 0 for step in range(1, 10)]
+    assert alphas[0] == 1.0 and alphas[2] != 1.0  # alpha is tuned with the actor's rounds
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    flags = [*TINY, "--eval-interval", "200", "--save-model", "--runs-dir", str(runs)]
+    trained = run_in_process("sac_continuous_action.py", *flags)
+    model = os.path.join(trained.summary["run_dir"], "agent.pt")
+    reloaded = run_in_process("sac_continuous_action.py", *TINY, "--load-model", model,
+                              "--runs-dir", str(runs))  # fmt: skip
+    return trained, reloaded
+
+
+def test_script_end_to_end(small_run):
+    trained, _ = small_run
+    summary = trained.summary
+    assert list(summary) == ["eval_mean_return", "train_seconds", "env_steps", "run_dir"]
+    assert summary["env_steps"] == 400
+    scalars = read_scalars(summary["run_dir"])
+    assert sum(v for _, v in scalars["charts/episodic_length"]) == 400
+    for tag in ["qf1_loss", "qf2_loss", "qf1_values", "qf_loss", "actor_loss", "alpha",
+                "alpha_loss"]:  # fmt: skip
+        assert scalars[f"losses/{tag}"], tag
+    assert [step for step, _ in scalars["charts/greedy_return"]] == [200, 400]
+    evals = [v for _, v in scalars["eval/episodic_return"]]
+    assert len(evals) == 2 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
+
+
+def test_the_saved_actor_and_critics_evaluate_again_to_the_same_return(small_run):
+    trained, reloaded = small_run
+    state = torch.load(os.path.join(trained.summary["run_dir"], "agent.pt"), weights_only=True)
+    assert {key.split(".")[0] for key in state} == {"actor", "critic"}
+    assert reloaded.summary["env_steps"] == 0 and reloaded.summary["run_dir"].endswith("-eval")
+    assert reloaded.summary["eval_mean_return"] == trained.summary["eval_mean_return"]
+
+
+def test_the_same_seed_gives_the_same_numbers_and_a_fixed_alpha_stays(small_run, tmp_path):
+    trained, _ = small_run
+    again = run_in_process("sac_continuous_action.py", *TINY, "--eval-interval", "200",
+                           "--runs-dir", str(tmp_path))  # fmt: skip
+    logs = [read_scalars(r.summary["run_dir"]) for r in (trained, again)]
+    for tag in ["charts/episodic_return", "losses/qf1_loss", "losses/alpha"]:
+        assert logs[0][tag] == logs[1][tag]
+    assert again.summary["eval_mean_return"] == trained.summary["eval_mean_return"]
+    fixed = run_in_process("sac_continuous_action.py", *TINY, "--no-autotune", "--alpha", "0.3",
+                           "--runs-dir", str(tmp_path))  # fmt: skip
+    alphas = {v for _, v in read_scalars(fixed.summary["run_dir"])["losses/alpha"]}
+    assert len(alphas) == 1 and alphas.pop() == pytest.approx(0.3)
+
+
+def test_bad_input_is_one_clear_line(tmp_path):
+    import test_td3_continuous_action  # noqa: F401  (registers the unbounded-action envs)
+
+    cases = [
+        (["--env-id", "CartPole-v1"], ["needs Box observations and Box actions", "Discrete"]),
+        (["--env-id", "UnboundedActions-v0"], ["needs bounded Box actions"]),
+        (["--batch-size", "2000", "--buffer-size", "1000"], ["above --buffer-size 1000"]),
+        (["--batch-size", "512", "--learning-starts", "100"], ["above --learning-starts 100"]),
+        (["--alpha", "0"], ["--alpha must be > 0"]),
+        (["--q-lr", "-1"], ["--policy-lr and --q-lr must be > 0"]),
+        (["--load-model", "missing.pt"], ["no such file"]),
+    ]
+    runs = tmp_path / "runs"
+    for flags, fragments in cases:
+        result = run_in_process("sac_continuous_action.py", *flags, "--runs-dir", str(runs),
+                                check=False)  # fmt: skip
+        assert_user_error(result, *fragments)
+    assert not runs.exists()
