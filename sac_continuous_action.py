@@ -10,10 +10,12 @@ reparameterised sample. With --autotune alpha is learned so the policy's entropy
 """
 
 import copy
+import errno
 import math
 import os
 import random
 import re
+import shutil
 import signal
 import sys
 import time
@@ -130,9 +132,8 @@ def check_args(args: Args) -> None:
         f"--batch-size {args.batch_size} is above --buffer-size {args.buffer_size}": (
             args.batch_size > args.buffer_size
         ),
-        f"--batch-size {args.batch_size} is above --learning-starts {args.learning_starts}: "
-        "the first minibatches would repeat a few transitions": (
-            args.batch_size > args.learning_starts
+        f"--batch-size {args.batch_size} is above --learning-starts {args.learning_starts}": (
+            args.batch_size > args.learning_starts  # the first minibatches: a few repeated
         ),
         f"--learning-starts {args.learning_starts} is not below --total-timesteps "
         f"{args.total_timesteps}: the run would never train": (
@@ -159,14 +160,6 @@ def make_env(env_id: str, max_episode_steps: int | None, render_mode=None) -> gy
     return env
 
 
-def mlp(in_features: int, hidden_sizes: tuple[int, ...], out_features: int) -> nn.Sequential:
-    layers = []
-    for size in hidden_sizes:
-        layers += [nn.Linear(in_features, size), nn.ReLU()]
-        in_features = size
-    return nn.Sequential(*layers, nn.Linear(in_features, out_features))
-
-
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # CleanRL's bounds of the Gaussian's log std
 
 
@@ -175,7 +168,12 @@ class Actor(nn.Module):
 
     def __init__(self, obs_space: gym.Space, action_space: gym.Space, hidden_sizes):
         super().__init__()
-        self.network = mlp(int(np.prod(obs_space.shape)), hidden_sizes, 2 * action_space.shape[0])
+        in_features = int(np.prod(obs_space.shape))
+        layers = []
+        for size in hidden_sizes:
+            layers += [nn.Linear(in_features, size), nn.ReLU()]
+            in_features = size
+        self.network = nn.Sequential(*layers, nn.Linear(in_features, 2 * action_space.shape[0]))
         high, low = (
             torch.as_tensor(b, dtype=torch.float32) for b in (action_space.high, action_space.low)
         )
@@ -383,18 +381,34 @@ def greedy_action(actor: Actor, obs, device: torch.device) -> np.ndarray:
         return (torch.tanh(mean[0]) * actor.action_scale + actor.action_bias).cpu().numpy()
 
 
-def save_model(agent: nn.Module, path: str) -> None:
-    """The state dict written whole or not at all: to a file beside `path`, then renamed over
-    it. A full disk (or any write error) is one error line and leaves no partial file."""
+def write_error(path: str, error: OSError, size: int | None = None) -> SystemExit:
+    """The one error line of a write to `path` that failed; for a full disk, the free space
+    and, where `size` is known, the bytes the file needs."""
+    line = f"error: cannot write {path}: {error.strerror or error}"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        needs = f"it needs {size / 1e6:.3g} MB, " if size else ""
+        line += f" ({needs}{free / 1e6:.3g} MB free)"
+    return SystemExit(line)
+
+
+def save_whole(path: str, write, size: int | None = None) -> None:
+    """Write a file whole or not at all: `write(file)` fills a temporary file beside `path`,
+    which replaces `path` once complete, so a kill or a full disk midway leaves no part of it.
+    `size`, the bytes it needs, goes in the error line of a full disk."""
+    partial = f"{path}.partial"
     try:
-        with open(path + ".partial", "wb") as f:
-            torch.save(agent.state_dict(), f)
-        os.replace(path + ".partial", path)
-    except (OSError, RuntimeError) as error:  # torch's writer reports ENOSPC as RuntimeError
-        if os.path.exists(path + ".partial"):
-            os.remove(path + ".partial")
-        reason = getattr(error, "strerror", None) or str(error).splitlines()[0]
-        raise SystemExit(f"error: cannot save {path}: {reason}") from None
+        with open(partial, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())  # some file systems report a full disk only here
+        os.replace(partial, path)
+    except BaseException as error:  # a signal too: what is left of the file goes
+        if os.path.exists(partial):
+            os.remove(partial)
+        if isinstance(error, OSError):
+            raise write_error(path, error, size) from None
+        raise
 
 
 if __name__ == "__main__":
@@ -572,8 +586,10 @@ if __name__ == "__main__":
                 wandb.log({"eval/video": [wandb.Video(path, format="mp4") for path in paths]})
             print(f"{len(paths)} videos in {video_dir}")
         if args.save_model:
-            save_model(agent, os.path.join(run_dir, "agent.pt"))
-            print(f"model saved to {os.path.join(run_dir, 'agent.pt')}")
+            model_path, state = os.path.join(run_dir, "agent.pt"), agent.state_dict()
+            size = sum(weight.nbytes for weight in state.values())
+            save_whole(model_path, lambda file: torch.save(state, file), size)
+            print(f"model saved to {model_path}")
 
     except KeyboardInterrupt:
         write_scalars()

@@ -3,13 +3,14 @@ averaging, and the script end to end on Pendulum."""
 
 import copy
 import os
+import signal
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from scripttools import assert_user_error, read_scalars, run_in_process
+from scripttools import assert_user_error, interrupt_script, read_scalars, run_in_process
 
 from td3_continuous_action import (
     Actor,
@@ -209,3 +210,12 @@ def test_bad_input_is_one_clear_line(tmp_path):
                                 check=False)  # fmt: skip
         assert_user_error(result, *fragments)
     assert not runs.exists()
+
+
+def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
+    flags = [*TINY, "--total-timesteps", "20000", "--runs-dir", str(tmp_path)]  # a line at 2000
+    result = interrupt_script("td3_continuous_action.py", *flags, sig=signal.SIGTERM)
+    assert result.returncode == 130, result.stderr
+    assert "interrupted at global_step=" in result.stderr and "Traceback" not in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert read_scalars(run_dir)["charts/episodic_return"]  # the episodes logged so far

@@ -23,7 +23,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import envs
 
 SCRIPTS = ["qlearning_tabular", "reinforce", "a2c", "ppo"]  # tests/test_dqn.py has dqn.py's
-ALL_SCRIPTS = [*SCRIPTS, "dqn", "ppo_continuous_action"]
+ALL_SCRIPTS = [*SCRIPTS, "dqn", "ppo_continuous_action", "td3_continuous_action",
+               "sac_continuous_action"]  # fmt: skip
 SHORT = {
     "qlearning_tabular": ["--total-episodes", "300"],
     "reinforce": ["--total-episodes", "100"],
@@ -146,7 +147,11 @@ def test_a_classic_control_video_without_pygame_is_one_clear_line(tmp_path, monk
 TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
                "dqn": ["--total-timesteps", "600", "--learning-starts", "100"],
                "ppo_continuous_action": ["--env-id", "InvertedPendulum-v5", "--total-timesteps",
-                                         "1000", "--num-steps", "500"]}  # fmt: skip
+                                         "1000", "--num-steps", "500"],
+               **dict.fromkeys(["td3_continuous_action", "sac_continuous_action"],
+                               ["--env-id", "InvertedPendulum-v5", "--total-timesteps", "300",
+                                "--learning-starts", "100", "--batch-size", "16",
+                                "--hidden-sizes", "8", "8"])}  # fmt: skip
 
 
 @pytest.mark.parametrize("name", ALL_SCRIPTS)
