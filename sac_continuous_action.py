@@ -74,13 +74,13 @@ class Args:
     batch_size: int = 256
     """the batch size of samples from the replay memory"""
     learning_starts: int = 5_000
-    """timestep to start learning (uniform random actions before it)"""
+    """timestep to start learning"""
     policy_frequency: int = 2
     """critic updates per round of actor updates (as many actor updates as critic ones)"""
     target_network_frequency: int = 1
     """critic updates per Polyak step of the target critics"""
     alpha: float = 0.2
-    """the entropy coefficient (its start, with --autotune)"""
+    """the entropy coefficient, without --autotune (with it alpha starts at 1, as CleanRL's)"""
     autotune: bool = True
     """if toggled, alpha is tuned so the policy's entropy stays near -dim(A)"""
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -513,7 +513,10 @@ if __name__ == "__main__":
         # The target critics: lagging copies that the TD targets are read from, so a gradient
         # step does not move its own target. SAC keeps no target actor.
         target_agent = nn.ModuleDict({"critic": copy.deepcopy(agent["critic"])})
-        log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=args.autotune)
+        initial_alpha = 1.0 if args.autotune else args.alpha
+        log_alpha = torch.tensor(
+            math.log(initial_alpha), device=device, requires_grad=args.autotune
+        )
         # fused: one kernel for all parameters rather than one per tensor
         optimizers = {
             "actor": torch.optim.Adam(agent["actor"].parameters(), lr=args.policy_lr, fused=True),
@@ -556,7 +559,7 @@ if __name__ == "__main__":
                     print(
                         f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
                         f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
-                        f"alpha={losses['losses/alpha'].item() if losses else args.alpha:.3f} "
+                        f"alpha={log_alpha.exp().item():.3f} "
                         f"SPS={sps}"
                     )
                 write_scalars()

@@ -62,7 +62,7 @@ class Args:
     total_timesteps: int | None = 1_000_000
     """training environment steps (the run ends with whichever budget runs out first)"""
     learning_rate: float = 3e-4
-    """the learning rate of the Adam optimizers (actor and critics)"""
+    """the learning rate of the Adam optimizer"""
     buffer_size: int = 1_000_000
     """the replay memory buffer size"""
     gamma: float = 0.99
@@ -76,7 +76,7 @@ class Args:
     exploration_noise: float = 0.1
     """the std of the Gaussian noise on the actor's action while training, times the scale"""
     learning_starts: int = 25_000
-    """timestep to start learning (uniform random actions before it)"""
+    """timestep to start learning"""
     policy_frequency: int = 2
     """critic updates per update of the actor and of the target networks (delayed updates)"""
     noise_clip: float = 0.5
