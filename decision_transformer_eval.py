@@ -752,13 +752,22 @@ def plot_returns(dataset_returns, marks, path):
 
 @contextlib.contextmanager
 def signals_held():
-    """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
-    exit can break its writer thread or hang."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    """SIGINT and SIGTERM that come inside the block wait for its end, then act as they would
+    have: raised inside TensorBoard's queue, they can break or hang its writer thread. (Blocked
+    with pthread_sigmask, they would not wait: from torch's import on another thread is there
+    to take them, and Python raises them in the main thread all the same.)"""
+    caught = []
+    handlers = {
+        sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+        for sig in (signal.SIGINT, signal.SIGTERM)
+    }
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if caught:
+        signal.raise_signal(caught[0])  # to the handler it was meant for
 
 
 def no_space_left(path, needed_bytes):

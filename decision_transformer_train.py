@@ -321,17 +321,6 @@ def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
     return "fp32", f"auto: {where} has no native bf16 ({', '.join(NATIVE_BF16.values())})"
 
 
-@contextlib.contextmanager
-def signals_held():
-    """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
-    exit can break its writer thread or hang."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-
-
 def no_space_left(path: str, needed_bytes: float) -> SystemExit:
     """The one line for a full disk: the file, the space free on its device, the space needed."""
     folder = os.path.dirname(os.path.abspath(path))
@@ -376,14 +365,14 @@ def save_model(model: DecisionTransformerModel, model_dir: str) -> None:
 
 
 def held_writes(writer: SummaryWriter, space_needed) -> None:
-    """Every write of `writer` holds SIGINT and SIGTERM (see signals_held), and a full disk in
+    """Every write of `writer` holds SIGINT and SIGTERM (see envs.signals_held), and a full disk in
     it is one line naming the event file. TensorBoard writes in a thread: its error comes back
     at the writer's next call (so flush before close)."""
     (event_file,) = glob.glob(os.path.join(writer.log_dir, "events.out.tfevents.*"))
 
     def held(method):
         def write(*args, **kwargs):
-            with signals_held():
+            with envs.signals_held():
                 try:
                     return method(*args, **kwargs)
                 except OSError as error:

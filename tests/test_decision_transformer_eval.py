@@ -4,6 +4,7 @@ import json
 import os
 import pickle
 import re
+import select
 import shutil
 import signal
 import struct
@@ -24,6 +25,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
 from transformers.utils import logging as transformers_logging
 
+import envs
 from decision_transformer_eval import (
     Args,
     action_metrics,
@@ -47,6 +49,7 @@ from decision_transformer_eval import (
     returns_to_go,
     rollout,
     select_trajectories,
+    signals_held,
     state_stats,
     trajectory_inputs,
 )
@@ -680,6 +683,32 @@ def test_an_interrupt_keeps_the_logs_and_says_where(local, tmp_path, sig):
     scalars = read_scalars(run_dir)
     assert scalars["dataset/trajectories"] == [(0, len(LENGTHS))]
     assert "open_loop/best_mae" in scalars and "open_loop/seconds" in scalars
+
+
+@pytest.mark.parametrize("held", [envs.signals_held, signals_held], ids=["envs", "eval"])
+def test_a_signal_another_thread_takes_waits_for_the_end_of_the_block(held):
+    """A SIGINT sent to the process inside signals_held is raised after the block. From torch's
+    import on, the kernel can give it to another thread (blocked with pthread_sigmask in this
+    one, it went there, and Python raised it here inside the block all the same)."""
+    idle = threading.Event()
+    threading.Thread(target=idle.wait).start()  # a thread to take the signal, as torch's do
+    read, write = os.pipe()
+    os.set_blocking(write, False)
+    wakeup = signal.set_wakeup_fd(write)  # Python writes to it once its handler is called
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
+    ended = False
+    try:
+        with pytest.raises(KeyboardInterrupt), held():
+            os.kill(os.getpid(), signal.SIGINT)
+            select.select([read], [], [])  # the signal has come, whichever thread took it
+            ended = True
+    finally:
+        signal.set_wakeup_fd(wakeup)
+        signal.signal(signal.SIGINT, handler)
+        idle.set()
+        os.close(read)
+        os.close(write)
+    assert ended
 
 
 def cut_short(path, keep):
