@@ -770,15 +770,19 @@ def signals_held():
         signal.raise_signal(caught[0])  # to the handler it was meant for
 
 
-def no_space_left(path, needed_bytes):
-    """The one line for a full disk: the file, the space free on its device, the space needed."""
+def no_space_left(path, error, needed_bytes):
+    """The one line for a full disk, worded as the algorithm scripts' write_error: the file,
+    the error, the space it needs (about) and the space free on its device."""
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(folder):
         folder = os.path.dirname(folder)
     free = shutil.disk_usage(folder).free
+    # safetensors' Rust I/O error has no errno, only its number in the text: "(os error 28)"
+    number = errno.EDQUOT if f"(os error {errno.EDQUOT})" in str(error) else errno.ENOSPC
+    reason = os.strerror(getattr(error, "errno", None) or number)
     return SystemExit(
-        f"error: no space left on the device to write {path}: {free / 1e6:.1f} MB free, about "
-        f"{needed_bytes / 1e6:.1f} MB needed; free some space and run again"
+        f"error: cannot write {path}: {reason} (it needs {needed_bytes / 1e6:,.3f} MB, "
+        f"{free / 1e6:,.3f} MB free)"
     )
 
 
@@ -803,7 +807,7 @@ def held_writes(writer, space_needed):
                     return method(*args, **kwargs)
                 except OSError as error:
                     if is_disk_full(error):
-                        raise no_space_left(event_file, space_needed()) from None
+                        raise no_space_left(event_file, error, space_needed()) from None
                     raise
 
         return write
@@ -829,7 +833,7 @@ def save_figure(fig, path):
         with contextlib.suppress(FileNotFoundError):
             os.remove(partial)
         if is_disk_full(error):
-            raise no_space_left(path, 2 * FIGURE_BYTES) from None
+            raise no_space_left(path, error, 2 * FIGURE_BYTES) from None
         raise
 
 
@@ -948,7 +952,7 @@ if __name__ == "__main__":
         writer = SummaryWriter(run_dir)  # its first event is written and flushed here
     except OSError as e:
         if is_disk_full(e):
-            raise no_space_left(run_dir, space_needed()) from None
+            raise no_space_left(run_dir, e, space_needed()) from None
         raise
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
     held_writes(writer, space_needed)

@@ -321,15 +321,19 @@ def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
     return "fp32", f"auto: {where} has no native bf16 ({', '.join(NATIVE_BF16.values())})"
 
 
-def no_space_left(path: str, needed_bytes: float) -> SystemExit:
-    """The one line for a full disk: the file, the space free on its device, the space needed."""
+def no_space_left(path: str, error: BaseException, needed_bytes: float) -> SystemExit:
+    """The one line for a full disk, worded as the algorithm scripts' write_error: the file,
+    the error, the space it needs (about) and the space free on its device."""
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(folder):
         folder = os.path.dirname(folder)
     free = shutil.disk_usage(folder).free
+    # safetensors' Rust I/O error has no errno, only its number in the text: "(os error 28)"
+    number = errno.EDQUOT if f"(os error {errno.EDQUOT})" in str(error) else errno.ENOSPC
+    reason = os.strerror(getattr(error, "errno", None) or number)
     return SystemExit(
-        f"error: no space left on the device to write {path}: {free / 1e6:.1f} MB free, about "
-        f"{needed_bytes / 1e6:.1f} MB needed; free some space and run again"
+        f"error: cannot write {path}: {reason} (it needs {needed_bytes / 1e6:,.3f} MB, "
+        f"{free / 1e6:,.3f} MB free)"
     )
 
 
@@ -360,7 +364,7 @@ def save_model(model: DecisionTransformerModel, model_dir: str) -> None:
     except BaseException as error:  # Ctrl-C included: no half folder stays behind
         shutil.rmtree(partial, ignore_errors=True)
         if is_disk_full(error):
-            raise no_space_left(model_dir, model_bytes(model)) from None
+            raise no_space_left(model_dir, error, model_bytes(model)) from None
         raise
 
 
@@ -377,7 +381,7 @@ def held_writes(writer: SummaryWriter, space_needed) -> None:
                     return method(*args, **kwargs)
                 except OSError as error:
                     if is_disk_full(error):
-                        raise no_space_left(event_file, space_needed()) from None
+                        raise no_space_left(event_file, error, space_needed()) from None
                     raise
 
         return write
@@ -575,7 +579,7 @@ if __name__ == "__main__":
         writer = SummaryWriter(run_dir)  # its first event is written and flushed here
     except OSError as error:
         if is_disk_full(error):
-            raise no_space_left(run_dir, space_needed()) from None
+            raise no_space_left(run_dir, error, space_needed()) from None
         raise
     held_writes(writer, space_needed)
     hyperparameters = {**vars(args), "precision": f"{precision} ({precision_reason})"}
@@ -711,7 +715,7 @@ if __name__ == "__main__":
     except OSError as error:  # a full disk in a write that names no file of its own (a video)
         if not is_disk_full(error):
             raise
-        raise no_space_left(error.filename or run_dir, space_needed()) from None
+        raise no_space_left(error.filename or run_dir, error, space_needed()) from None
     eval_envs.close()
     writer.flush()  # a write that failed in TensorBoard's thread is raised here, close hides it
     writer.close()

@@ -775,6 +775,6 @@ def test_a_full_disk_is_one_line_and_leaves_no_partial_file(local, tmp_path, mon
                             check=False)  # fmt: skip
     (run_dir,) = tmp_path.iterdir()
     png = run_dir / "open_loop_best_joint0.png"
-    assert_user_error(result, f"no space left on the device to write {png}: ", "MB free, about")
+    assert_user_error(result, f"cannot write {png}: No space left on device (it needs ", "MB free)")
     assert sorted(p.name for p in run_dir.iterdir() if "tfevents" not in p.name) == []
     assert read_scalars(run_dir)["open_loop/best_mae"]

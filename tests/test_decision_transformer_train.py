@@ -603,8 +603,8 @@ def test_a_full_disk_at_the_save_is_one_line_and_no_folder(trained, tmp_path, mo
                             *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
                             check=False)  # fmt: skip
     (run_dir,) = tmp_path.iterdir()
-    assert_user_error(result, f"no space left on the device to write {run_dir / 'model'}: ",
-                      "MB free, about", "MB needed")  # fmt: skip
+    assert_user_error(result, f"cannot write {run_dir / 'model'}: No space left on device (it "
+                      "needs ", "MB free)")  # fmt: skip
     assert not (run_dir / "model").exists() and not (run_dir / "model.partial").exists()
     assert read_scalars(run_dir)["losses/action_mse"]  # what was written reads
 
@@ -629,8 +629,8 @@ def test_a_full_disk_under_the_event_file_is_one_line(trained, tmp_path, monkeyp
     monkeypatch.undo()
     (run_dir,) = tmp_path.iterdir()
     (event_file,) = run_dir.glob("events.out.tfevents.*")
-    assert_user_error(result, f"no space left on the device to write {event_file}: ",
-                      "MB free, about")  # fmt: skip
+    assert_user_error(result, f"cannot write {event_file}: No space left on device (it needs ",
+                      "MB free)")  # fmt: skip
     assert "Exception in thread" not in result.stderr
     assert not (run_dir / "model").exists()
     logged = read_scalars(run_dir)["losses/action_mse"]
