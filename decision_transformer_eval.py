@@ -752,24 +752,37 @@ def plot_returns(dataset_returns, marks, path):
 
 @contextlib.contextmanager
 def signals_held():
-    """SIGINT and SIGTERM wait until the block ends: raised inside TensorBoard's queue, the
-    exit can break its writer thread or hang."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    """SIGINT and SIGTERM that come inside the block wait for its end, then act as they would
+    have: raised inside TensorBoard's queue, they can break or hang its writer thread. (Blocked
+    with pthread_sigmask, they would not wait: from torch's import on another thread is there
+    to take them, and Python raises them in the main thread all the same.)"""
+    caught = []
+    handlers = {
+        sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+        for sig in (signal.SIGINT, signal.SIGTERM)
+    }
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if caught:
+        signal.raise_signal(caught[0])  # to the handler it was meant for
 
 
-def no_space_left(path, needed_bytes):
-    """The one line for a full disk: the file, the space free on its device, the space needed."""
+def no_space_left(path, error, needed_bytes):
+    """The one line for a full disk, worded as the algorithm scripts' write_error: the file,
+    the error, the space it needs (about) and the space free on its device."""
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(folder):
         folder = os.path.dirname(folder)
     free = shutil.disk_usage(folder).free
+    # safetensors' Rust I/O error has no errno, only its number in the text: "(os error 28)"
+    number = errno.EDQUOT if f"(os error {errno.EDQUOT})" in str(error) else errno.ENOSPC
+    reason = os.strerror(getattr(error, "errno", None) or number)
     return SystemExit(
-        f"error: no space left on the device to write {path}: {free / 1e6:.1f} MB free, about "
-        f"{needed_bytes / 1e6:.1f} MB needed; free some space and run again"
+        f"error: cannot write {path}: {reason} (it needs {needed_bytes / 1e6:,.3f} MB, "
+        f"{free / 1e6:,.3f} MB free)"
     )
 
 
@@ -794,7 +807,7 @@ def held_writes(writer, space_needed):
                     return method(*args, **kwargs)
                 except OSError as error:
                     if is_disk_full(error):
-                        raise no_space_left(event_file, space_needed()) from None
+                        raise no_space_left(event_file, error, space_needed()) from None
                     raise
 
         return write
@@ -820,7 +833,7 @@ def save_figure(fig, path):
         with contextlib.suppress(FileNotFoundError):
             os.remove(partial)
         if is_disk_full(error):
-            raise no_space_left(path, 2 * FIGURE_BYTES) from None
+            raise no_space_left(path, error, 2 * FIGURE_BYTES) from None
         raise
 
 
@@ -939,7 +952,7 @@ if __name__ == "__main__":
         writer = SummaryWriter(run_dir)  # its first event is written and flushed here
     except OSError as e:
         if is_disk_full(e):
-            raise no_space_left(run_dir, space_needed()) from None
+            raise no_space_left(run_dir, e, space_needed()) from None
         raise
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
     held_writes(writer, space_needed)
