@@ -18,7 +18,9 @@ import re
 import shutil
 import signal
 import sys
+import threading
 import time
+import zipfile
 from collections import deque
 from dataclasses import dataclass
 from importlib.util import find_spec
@@ -129,15 +131,16 @@ def check_args(args: Args) -> None:
         "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
         "--tau must be in (0, 1]": not 0 < args.tau <= 1,
         "--alpha must be > 0": args.alpha <= 0,
-        f"--batch-size {args.batch_size} is above --buffer-size {args.buffer_size}": (
-            args.batch_size > args.buffer_size
-        ),
-        f"--batch-size {args.batch_size} is above --learning-starts {args.learning_starts}": (
-            args.batch_size > args.learning_starts  # the first minibatches: a few repeated
-        ),
         f"--learning-starts {args.learning_starts} is not below --total-timesteps "
         f"{args.total_timesteps}: the run would never train": (
             args.learning_starts >= (args.total_timesteps or math.inf)
+        ),
+        # minibatches are drawn with replacement: a batch larger than what is stored repeats it
+        f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}: "
+        "every minibatch would repeat transitions": args.batch_size > args.buffer_size,
+        f"--batch-size {args.batch_size} is larger than --learning-starts "
+        f"{args.learning_starts}: the first minibatches would repeat transitions": (
+            args.batch_size > args.learning_starts
         ),
         "--hidden-sizes needs at least one layer, each of at least 1 unit": (
             not args.hidden_sizes or min(args.hidden_sizes) < 1
@@ -155,7 +158,7 @@ def check_args(args: Args) -> None:
 def make_env(env_id: str, max_episode_steps: int | None, render_mode=None) -> gym.Env:
     spaces = {"observations": gym.spaces.Box, "actions": gym.spaces.Box}
     env = envs.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode, **spaces)
-    if not env.action_space.is_bounded():  # the policy's tanh is scaled to the bounds
+    if not env.action_space.is_bounded():  # the actor's tanh is scaled to the bounds
         raise SystemExit(f"error: this script needs bounded Box actions; {env_id}'s are unbounded")
     return env
 
@@ -387,8 +390,8 @@ def write_error(path: str, error: OSError, size: int | None = None) -> SystemExi
     line = f"error: cannot write {path}: {error.strerror or error}"
     if error.errno in (errno.ENOSPC, errno.EDQUOT):
         free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
-        needs = f"it needs {size / 1e6:.3g} MB, " if size else ""
-        line += f" ({needs}{free / 1e6:.3g} MB free)"
+        needs = f"it needs {size / 1e6:,.3f} MB, " if size else ""
+        line += f" ({needs}{free / 1e6:,.3f} MB free)"
     return SystemExit(line)
 
 
@@ -445,8 +448,12 @@ if __name__ == "__main__":
             agent.load_state_dict(state)  # strict: every weight of this network, its shape
         except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
             detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
+            with open(args.load_model, "rb") as file:  # a zip, as torch.save writes, cut short
+                cut = file.read(4) == b"PK\x03\x04" and not zipfile.is_zipfile(file)  # of its end
             reason = (
-                detail[1].strip()
+                "the file is truncated (cut off while it was written?)"
+                if cut or isinstance(error, EOFError)  # EOFError: an empty file
+                else detail[1].strip()
                 if isinstance(error, RuntimeError) and len(detail) > 1
                 else f"not a state dict saved with --save-model ({type(error).__name__})"
             )
@@ -485,7 +492,19 @@ if __name__ == "__main__":
             dir=run_dir,
             save_code=True,
         )
-    writer = SummaryWriter(run_dir)
+    # A write that fails in TensorBoard's writer thread (a full disk) is raised again at the
+    # next add or flush, which make it one error line: the thread's traceback would bury it.
+    threading.excepthook = lambda hook: (
+        None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    )
+    event_file = os.path.join(run_dir, "events.out.tfevents.*")
+    try:
+        writer = SummaryWriter(run_dir)
+    except OSError as error:
+        line = write_error(event_file, error)
+        if not args.track:  # W&B writes there too; else it holds only the empty event file
+            shutil.rmtree(run_dir)
+        raise line from None
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -496,13 +515,17 @@ if __name__ == "__main__":
     # break or hang its writer thread).
     scalars = []  # (tag, value, step)
 
-    def write_scalars():
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        for scalar in scalars:
-            writer.add_scalar(*scalar)
-        scalars.clear()
-        writer.flush()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    def write_scalars(close=False):
+        with envs.signals_held():
+            try:
+                for scalar in scalars:
+                    writer.add_scalar(*scalar)
+                scalars.clear()
+                writer.flush()  # waits for the writer thread: a write that failed there raises
+                if close:
+                    writer.close()
+            except OSError as error:
+                raise write_error(event_file, error) from None
 
     episode, global_step, train_seconds = 0, 0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -593,6 +616,7 @@ if __name__ == "__main__":
             size = sum(weight.nbytes for weight in state.values())
             save_whole(model_path, lambda file: torch.save(state, file), size)
             print(f"model saved to {model_path}")
+        write_scalars(close=True)  # with the figure and the videos' GIFs
 
     except KeyboardInterrupt:
         write_scalars()
@@ -601,9 +625,11 @@ if __name__ == "__main__":
             file=sys.stderr,
         )
         raise SystemExit(130) from None
+    # The run is done, its files are whole and closed: a signal now only ends the process.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     env.close()
     eval_env.close()
-    writer.close()
     if args.track:
         wandb.finish()
     summary.update(train_seconds=train_seconds, env_steps=global_step)
