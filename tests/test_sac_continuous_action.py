@@ -1,17 +1,20 @@
 """SAC: the tanh-squashed Gaussian's log-probability, the soft target, the delayed updates,
 alpha's tuning, and the script end to end on Pendulum."""
 
+import errno
 import math
 import os
+import re
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from scripttools import assert_user_error, read_scalars, run_in_process
+from scripttools import assert_user_error, fill_disk_after, read_scalars, run_in_process
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
+import envs
 from sac_continuous_action import Actor, Args, TwinCritic, sac_update, squashed_gaussian
 
 OBS = gym.spaces.Box(-np.inf, np.inf, (3,))
@@ -172,8 +175,11 @@ def test_bad_input_is_one_clear_line(tmp_path):
     cases = [
         (["--env-id", "CartPole-v1"], ["needs Box observations and Box actions", "Discrete"]),
         (["--env-id", "UnboundedActions-v0"], ["needs bounded Box actions"]),
-        (["--batch-size", "2000", "--buffer-size", "1000"], ["above --buffer-size 1000"]),
-        (["--batch-size", "512", "--learning-starts", "100"], ["above --learning-starts 100"]),
+        (["--batch-size", "2000", "--buffer-size", "1000"], ["larger than --buffer-size 1000"]),
+        (
+            ["--batch-size", "512", "--learning-starts", "100"],
+            ["larger than --learning-starts 100"],
+        ),
         (["--alpha", "0"], ["--alpha must be > 0"]),
         (["--q-lr", "-1"], ["--policy-lr and --q-lr must be > 0"]),
         (["--load-model", "missing.pt"], ["no such file"]),
@@ -184,3 +190,64 @@ def test_bad_input_is_one_clear_line(tmp_path):
                                 check=False)  # fmt: skip
         assert_user_error(result, *fragments)
     assert not runs.exists()
+
+
+def test_a_kill_while_saving_leaves_no_part_and_a_truncated_file_is_named(tmp_path, monkeypatch):
+    def killed_saving(state, file):  # SIGTERM inside torch.save, deterministically
+        assert file.name.endswith("agent.pt.partial"), "written beside it, then renamed"
+        file.write(b"PK\x03\x04")  # a part of the file
+        raise KeyboardInterrupt
+
+    save = torch.save
+    monkeypatch.setattr(torch, "save", killed_saving)
+    flags = [*TINY, "--save-model", "--runs-dir", str(tmp_path)]
+    result = run_in_process("sac_continuous_action.py", *flags, check=False)
+    assert result.returncode == 130 and "interrupted at global_step=400" in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert not [name for name in os.listdir(run_dir) if name.startswith("agent")]
+    model = tmp_path / "agent.pt"
+    pendulum = gym.make("Pendulum-v1")
+    spaces = (pendulum.observation_space, pendulum.action_space)
+    agent = {"actor": Actor(*spaces, (8, 8)), "critic": TwinCritic(*spaces, (8, 8))}
+    save(nn.ModuleDict(agent).state_dict(), model)
+    model.write_bytes(model.read_bytes()[:-30])  # cut off before its end
+    result = run_in_process("sac_continuous_action.py", *TINY, "--load-model", str(model),
+                            "--runs-dir", str(tmp_path), check=False)  # fmt: skip
+    assert_user_error(result, f"cannot load {model}: the file is truncated")
+
+
+def test_a_full_disk_is_one_line_and_what_was_written_stays_readable(tmp_path, monkeypatch):
+    flags = [*TINY, "--runs-dir", str(tmp_path)]
+    fill_disk_after(monkeypatch, 1800)  # the event file (1.9 kB) fills it at the end
+    result = run_in_process("sac_continuous_action.py", *flags, check=False)
+    assert_user_error(result, "cannot write", "events.out.tfevents", "No space left", "MB free")
+    (run_dir,) = tmp_path.iterdir()
+    assert read_scalars(run_dir)["charts/episodic_return"]  # up to where the disk filled
+    fill_disk_after(monkeypatch, 0)  # the run folder can be made, nothing written in it
+    result = run_in_process("sac_continuous_action.py", *flags, "--seed", "2", check=False)
+    assert_user_error(result, "cannot write", "events.out.tfevents", "No space left")
+    assert not list(tmp_path.glob("*__2__*"))  # it would hold an empty event file only
+    monkeypatch.undo()
+
+    def full(fd):  # the logs fit, the model does not
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    result = run_in_process("sac_continuous_action.py", *flags, "--seed", "3", "--save-model",
+                            check=False)  # fmt: skip
+    assert_user_error(result, "agent.pt: No space left on device (it needs 0.0", "MB free)")
+    (run_dir,) = tmp_path.glob("*__3__*")
+    assert not [name for name in os.listdir(run_dir) if name.startswith("agent")]
+    assert read_scalars(run_dir)["eval/episodic_return"]  # the logs are kept
+
+
+def test_a_long_evaluation_prints_its_progress(tmp_path, monkeypatch):
+    monkeypatch.setattr(envs, "PROGRESS_SECONDS", 0.0)  # a line at every step, none waited for
+    flags = [*TINY, "--eval-episodes", "3", "--runs-dir", str(tmp_path)]
+    lines = run_in_process("sac_continuous_action.py", *flags).stdout.splitlines()
+    progress = [line for line in lines if line.startswith("[eval ")]
+    assert progress[0] == "[eval   0%] episode=0/3 steps=1 mean_return=nan" and len(progress) > 3
+    assert re.fullmatch(
+        r"\[eval  67%\] episode=2/3 steps=600 mean_return=-?\d+\.\d\d", progress[-1]
+    )
+    assert lines[lines.index(progress[-1]) + 1].startswith("greedy evaluation, 3 episodes")
