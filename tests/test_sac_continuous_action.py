@@ -5,13 +5,20 @@ import errno
 import math
 import os
 import re
+import signal
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from scripttools import assert_user_error, fill_disk_after, read_scalars, run_in_process
+from scripttools import (
+    assert_user_error,
+    fill_disk_after,
+    interrupt_script,
+    read_scalars,
+    run_in_process,
+)
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 import envs
@@ -190,6 +197,15 @@ def test_bad_input_is_one_clear_line(tmp_path):
                                 check=False)  # fmt: skip
         assert_user_error(result, *fragments)
     assert not runs.exists()
+
+
+def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
+    flags = [*TINY, "--total-timesteps", "3000", "--runs-dir", str(tmp_path)]  # a line at 300
+    result = interrupt_script("sac_continuous_action.py", *flags, sig=signal.SIGTERM)
+    assert result.returncode == 130, result.stderr
+    assert "interrupted at global_step=" in result.stderr and "Traceback" not in result.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert read_scalars(run_dir)["charts/episodic_return"]  # the episodes logged so far
 
 
 def test_a_kill_while_saving_leaves_no_part_and_a_truncated_file_is_named(tmp_path, monkeypatch):
