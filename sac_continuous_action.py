@@ -345,9 +345,9 @@ def update_target(target_network: nn.Module, network: nn.Module, tau: float) -> 
 
 def run_episode(env, agent, target_agent, optimizers, log_alpha, buffer, rng, global_step, args):
     """One training episode, cut where the step budget ends: uniform random actions until
-    learning starts, then the policy's samples, into the replay buffer, each step followed by
-    its update. Returns the episode's return, length and the last update's losses (None
-    before learning starts)."""
+    learning starts, then the policy's own samples, into the replay buffer, each step
+    followed by its update. Returns the episode's return, length and the last update's losses
+    (None before learning starts)."""
     actor, device = agent["actor"], next(agent.parameters()).device
     last_step = args.total_timesteps or math.inf
     obs, _ = env.reset()  # one env, reset here: no vector-env autoreset step enters the buffer
