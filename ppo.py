@@ -132,6 +132,12 @@ def check_args(args: Args) -> None:
         "set --total-episodes or --total-timesteps": not (
             args.total_episodes or args.total_timesteps
         ),
+        "--num-envs must be <= --episodes-per-batch: an env with no episode of the batch idles": (
+            args.num_envs > args.episodes_per_batch
+        ),
+        # enough for batches of a thousand episodes; a SyncVectorEnv steps its envs one after
+        # another, and a Hopper-v5 env takes 1.1 MB and 20 ms to make (100,000: 110 GB)
+        "--num-envs must be <= 1024": args.num_envs > 1024,
         "--eval-interval must be >= 0": args.eval_interval < 0,
         "--learning-rate must be > 0": args.learning_rate <= 0,
         "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
@@ -218,41 +224,47 @@ def sample_actions(cdf: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return (cdf > rng.random((len(cdf), 1))).argmax(axis=1)
 
 
-def collect_episodes(vector_env, agent, device, num_episodes: int, rng, greedy=False) -> dict:
-    """Run exactly `num_episodes` whole episodes from a reset, with the agent's policy sampled
-    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
-    rewards, next_obs, terminations (a terminal state reached), dones (last step of an episode,
-    terminated or truncated) and valid (a real sample), plus each episode's return, length,
-    success and end step (the number of samples in the batch when it ended).
+def collect_episodes(
+    vector_env, agent, device, num_episodes: int, rng, greedy=False, max_steps=math.inf
+) -> dict:
+    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled with
+    `rng`, or greedy; fewer where the batch reaches `max_steps` samples (the budget left) first:
+    an env whose episode ends then starts no other, each finishes the one it is in. Returns
+    per-step arrays of shape (steps, num_envs): obs, actions, rewards, next_obs, terminations (a
+    terminal state reached), dones (last step of an episode, terminated or truncated) and valid
+    (a real sample), plus each episode's return, length, success and end step (the number of
+    samples in the batch when it ended).
     """
     obs_space, num_envs = vector_env.single_observation_space, vector_env.num_envs
     # The policy does not change while a batch is collected: for Discrete observations every
     # state goes through the network once, then a step is a lookup; Box ones take a forward pass.
     discrete = isinstance(obs_space, gym.spaces.Discrete)
     table = action_table(agent, np.arange(obs_space.n), device, greedy) if discrete else None
-    # Each env runs a share of the episodes fixed before any starts: keeping whichever
-    # episodes finish first instead would over-sample the short ones.
+    # Each env runs a share of the episodes fixed before any starts, and every episode started
+    # is finished: keeping whichever episodes finish first would over-sample the short ones.
     remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
-    active, episodes_left = remaining > 0, num_episodes
+    active, samples = remaining > 0, 0
     # The step after an episode ends only restarts that env (Gymnasium's next-step
     # autoreset): its action is ignored, so it is no sample.
     fresh = np.ones(num_envs, dtype=bool)
     obs, _ = vector_env.reset()
     steps, successes = [], []
-    while episodes_left:
+    while active.any():
         policy = action_table(agent, obs, device, greedy) if table is None else table[obs]
         actions = policy if greedy else sample_actions(policy, rng)
         next_obs, rewards, terminations, truncations, infos = vector_env.step(actions)
         valid = active & fresh
         ended = terminations | truncations
         dones = ended & valid
+        samples += np.count_nonzero(valid)
         # next_obs is the real last observation of an episode: the reset comes a step later.
         steps.append((obs, actions, rewards, next_obs, terminations & valid, dones, valid))
         if "is_success" in infos:
             successes.append(infos["is_success"])
-        if finished := np.count_nonzero(dones):  # envs done with their share idle till the end
-            episodes_left -= finished
+        if dones.any():  # envs done with their share idle till the end
             remaining -= dones
+            if samples >= max_steps:  # nor does any once the budget is spent
+                remaining[dones] = 0
             active = remaining > 0
         fresh = ~ended
         obs = next_obs
@@ -460,9 +472,13 @@ if __name__ == "__main__":
         progress, reported_progress, evaluations = 0.0, 0.0, 0
         started = last_print = time.perf_counter()
         while args.load_model is None and progress < 1:
-            # the last batch holds only the episodes left (min with inf: an int all the same)
+            # the last batch holds only the episodes left (min with inf: an int all the same),
+            # and starts none once the steps left are spent: it overshoots by its last ones only
             num_episodes = min(args.episodes_per_batch, (args.total_episodes or math.inf) - episode)
-            batch = collect_episodes(vector_env, agent, device, num_episodes, rng)
+            steps_left = (args.total_timesteps or math.inf) - global_step
+            batch = collect_episodes(
+                vector_env, agent, device, num_episodes, rng, max_steps=steps_left
+            )
             if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
                 optimizer.param_groups[0]["lr"] = (1 - progress) * args.learning_rate
             valid = batch["valid"]

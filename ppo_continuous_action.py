@@ -8,7 +8,10 @@ are normalised by a running mean and variance and rewards divided by the running
 discounted return (WindyGrid's one-hot states and +-100 rewards needed neither). The statistics
 are Agent buffers, frozen while a batch is collected: `--save-model` keeps them, so a reloaded
 agent evaluates as the run ended (CleanRL issue 400: without them, near random). Batches are
-whole episodes, as many as filled about `num_steps` steps last time (CleanRL's 2,048 a rollout).
+whole episodes, as many as come nearest `num_steps` steps (CleanRL's 2,048 a rollout), counted as
+they are collected: an episode ends the batch where one more of the batch's mean length so far
+would end further from `num_steps`. The last batch also takes what would be less than half a
+batch after it, and starts no episode once the budget is spent.
 """
 
 import math
@@ -61,7 +64,7 @@ class Args:
     total_timesteps: int | None = 1_000_000
     """training environment steps (the run ends with whichever budget runs out first)"""
     num_steps: int = 2048
-    """about this many steps of whole episodes for each update (by the last batch's lengths)"""
+    """about this many steps of whole episodes for each update (the episode count nearest it)"""
     num_envs: int = 1
     """environments stepped in parallel while collecting a batch"""
     learning_rate: float = 3e-4
@@ -128,6 +131,12 @@ def check_args(args: Args) -> None:
         "set --total-episodes or --total-timesteps": not (
             args.total_episodes or args.total_timesteps
         ),
+        "--num-envs must be <= --num-steps: each env runs a whole episode of the batch at least": (
+            args.num_envs > args.num_steps
+        ),
+        # enough for batches of a thousand episodes; a SyncVectorEnv steps its envs one after
+        # another, and a Hopper-v5 env takes 1.1 MB and 20 ms to make (100,000: 110 GB)
+        "--num-envs must be <= 1024": args.num_envs > 1024,
         "--eval-interval must be >= 0": args.eval_interval < 0,
         "--learning-rate must be > 0": args.learning_rate <= 0,
         "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
@@ -263,38 +272,54 @@ def sample_actions(actor: dict, obs: np.ndarray, rng, greedy: bool = False) -> n
     return x if greedy else x + actor["action_std"] * rng.standard_normal(x.shape)
 
 
-def collect_episodes(vector_env, agent, device, num_episodes: int, rng, greedy=False) -> dict:
-    """Run exactly `num_episodes` whole episodes from a reset, with the agent's policy sampled
-    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
-    rewards, next_obs, terminations (a terminal state reached), dones (last step of an episode,
-    terminated or truncated) and valid (a real sample), plus each episode's return, length,
-    success and end step (the number of samples in the batch when it ended).
+def collect_episodes(
+    vector_env, agent, device, num_episodes: int, rng, greedy=False, max_steps=math.inf,
+    num_steps=math.inf,
+) -> dict:  # fmt: skip
+    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled with
+    `rng`, or greedy; fewer where the batch reaches `max_steps` samples (the budget left) or
+    comes nearest `num_steps` first (and leaves `num_steps / 2` of the budget at least): an env
+    whose episode ends then starts no other, each finishes the one it is in. Returns per-step
+    arrays of shape (steps, num_envs): obs, actions, rewards, next_obs, terminations (a terminal
+    state reached), dones (last step of an episode, terminated or truncated) and valid (a real
+    sample), plus each episode's return, length, success and end step (the number of samples in
+    the batch when it ended).
     """
     action_space, num_envs = vector_env.single_action_space, vector_env.num_envs
     actor = numpy_actor(agent)  # the policy does not change while a batch is collected
-    # Each env runs a share of the episodes fixed before any starts: keeping whichever
-    # episodes finish first instead would over-sample the short ones.
+    # Each env runs a share of the episodes fixed before any starts, and every episode started
+    # is finished: keeping whichever episodes finish first would over-sample the short ones.
     remaining = num_episodes // num_envs + (np.arange(num_envs) < num_episodes % num_envs)
-    active, episodes_left = remaining > 0, num_episodes
+    active, samples = remaining > 0, 0
+    lengths, episodes_ended = np.zeros(num_envs, dtype=int), 0  # lengths: of those under way
     # The step after an episode ends only restarts that env (Gymnasium's next-step
     # autoreset): its action is ignored, so it is no sample.
     fresh = np.ones(num_envs, dtype=bool)
     obs, _ = vector_env.reset()
     steps, successes = [], []
-    while episodes_left:
+    while active.any():
         actions = sample_actions(actor, obs, rng, greedy)  # the log-probability is of these,
         stepped = np.clip(actions, action_space.low, action_space.high)  # the env gets these
         next_obs, rewards, terminations, truncations, infos = vector_env.step(stepped)
         valid = active & fresh
         ended = terminations | truncations
         dones = ended & valid
+        samples += np.count_nonzero(valid)
+        lengths += valid
         # next_obs is the real last observation of an episode: the reset comes a step later.
         steps.append((obs, actions, rewards, next_obs, terminations & valid, dones, valid))
         if "is_success" in infos:
             successes.append(infos["is_success"])
-        if finished := np.count_nonzero(dones):  # envs done with their share idle till the end
-            episodes_left -= finished
+        if dones.any():  # envs done with their share idle till the end
             remaining -= dones
+            lengths[dones], episodes_ended = 0, episodes_ended + np.count_nonzero(dones)
+            mean_length = (samples - lengths.sum()) / episodes_ended  # of the ended ones
+            # nor once the budget is spent, nor where one more of the mean length would end
+            # further from num_steps than the batch is now (the episode count nearest it),
+            # unless the budget left after it would be a batch of less than num_steps / 2
+            nearest = samples + mean_length / 2 >= num_steps
+            if samples >= max_steps or nearest and max_steps - samples >= num_steps / 2:
+                remaining[dones] = 0
             active = remaining > 0
         fresh = ~ended
         obs = next_obs
@@ -560,14 +585,16 @@ if __name__ == "__main__":
         )
         recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
         progress, reported_progress, evaluations = 0.0, 0.0, 0
-        mean_length = 20.0  # episodes start short: the first batch, of about num_steps / 20
         started = last_print = time.perf_counter()
         while args.load_model is None and progress < 1:
-            # whole episodes, as many as fill about num_steps at the last batch's mean length
-            episodes_per_batch = max(1, round(args.num_steps / mean_length))
-            num_episodes = min(episodes_per_batch, (args.total_episodes or math.inf) - episode)
-            batch = collect_episodes(vector_env, agent, device, num_episodes, rng)
-            mean_length = batch["episode_lengths"].mean()
+            # the last batch holds only the episodes left (no more than num_steps: each has a step),
+            # and starts none once the steps left are spent: it overshoots by its last ones only
+            num_episodes = min(args.num_steps, (args.total_episodes or math.inf) - episode)
+            steps_left = (args.total_timesteps or math.inf) - global_step
+            batch = collect_episodes(
+                vector_env, agent, device, num_episodes, rng, max_steps=steps_left,
+                num_steps=args.num_steps,
+            )  # fmt: skip
             if args.save_dataset is not None:
                 dataset += d4rl_trajectories(batch, action_space)
             if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
