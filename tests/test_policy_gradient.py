@@ -438,6 +438,8 @@ def test_bad_input_is_one_clear_line(name, tmp_path):
         (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
         (["--env-id", "NoSuchEnv-v0"], ["cannot make environment"]),
         (["--num-envs", "0"], ["--num-envs"]),
+        (["--num-envs", "11"], ["--num-envs must be <= --episodes-per-batch"]),
+        (["--num-envs", "2000", "--episodes-per-batch", "2000"], ["--num-envs must be <= 1024"]),
         (["--episodes-per-batch", "0", "--gamma", "1.5"], ["--episodes-per-batch", "--gamma"]),
         (["--seed", "-1"], ["--seed must be in [0, 2**32 - 1]"]),
         (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
@@ -494,6 +496,20 @@ def test_progress_follows_the_budget_that_ends_the_run(name, tmp_path):
     progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
     assert len(progress) >= 8 and progress[-1].startswith("[100%]")
     assert 2000 <= result.summary["env_steps"] < 2000 + 4 * 500
+
+
+@pytest.mark.parametrize("name", ["reinforce", "a2c"])
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_a_step_budget_starts_no_episode_once_spent(name, num_envs, tmp_path):
+    # MountainCar's episodes all last 200 steps for a new policy: 10 a batch would be 2,000
+    result = run_in_process(
+        f"{name}.py", "--env-id", "MountainCar-v0", "--episodes-per-batch", "10", "--num-envs",
+        str(num_envs), "--total-timesteps", "300", "--total-episodes", "None", "--hidden-size",
+        "8", "--eval-episodes", "1", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert result.summary["env_steps"] == 400  # past 300 only by the episodes under way
+    lengths = read_scalars(result.summary["run_dir"])["charts/episodic_length"]
+    assert [length for _, length in lengths] == [200, 200]
 
 
 def test_a_killed_run_keeps_its_scalars(tmp_path):

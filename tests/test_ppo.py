@@ -253,12 +253,27 @@ def test_runs_on_a_box_observation_env_with_a_step_budget(tmp_path):
     assert 8 <= result.summary["eval_mean_return"] <= 500
 
 
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_a_step_budget_starts_no_episode_once_spent(num_envs, tmp_path):
+    # MountainCar's episodes all last 200 steps for a new policy: 20 a batch would be 4,000
+    result = run_in_process(
+        "ppo.py", "--env-id", "MountainCar-v0", "--num-envs", str(num_envs), "--total-timesteps",
+        "300", "--total-episodes", "None", "--hidden-size", "8", "--eval-episodes", "1",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    assert result.summary["env_steps"] == 400  # past 300 only by the episodes under way
+    lengths = read_scalars(result.summary["run_dir"])["charts/episodic_length"]
+    assert [length for _, length in lengths] == [200, 200]
+
+
 def test_bad_input_is_one_clear_line(tmp_path):
     other = tmp_path / "a2c_agent.pt"
     torch.save(a2c.Agent(gym.spaces.Discrete(100), 4, 128).state_dict(), other)
     cases = [
         (["--env-id", "Pendulum-v1"], ["Discrete actions", "Pendulum-v1", "Box"]),
         (["--num-envs", "0"], ["--num-envs"]),
+        (["--num-envs", "21"], ["--num-envs must be <= --episodes-per-batch"]),
+        (["--num-envs", "2000", "--episodes-per-batch", "2000"], ["--num-envs must be <= 1024"]),
         (["--update-epochs", "0", "--num-minibatches", "0"],
          ["--update-epochs must be at least 1", "--num-minibatches must be at least 1"]),
         (["--gae-lambda", "1.5", "--clip-coef", "0"], ["--gae-lambda", "--clip-coef must be > 0"]),

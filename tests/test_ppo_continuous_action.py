@@ -121,6 +121,45 @@ def test_pendulum_runs_and_the_same_seed_gives_the_same_numbers(tmp_path):
     assert first.summary["eval_mean_return"] == second.summary["eval_mean_return"]
 
 
+def test_a_batch_holds_the_episode_count_nearest_num_steps():
+    vector_env = pca.make_envs("Pendulum-v1", 1)  # episodes of 200 steps, always
+    vector_env.reset(seed=0)
+    agent = pca.Agent(vector_env.single_observation_space, vector_env.single_action_space, 8)
+    rng = np.random.default_rng(0)
+    for num_steps, max_steps, lengths in [
+        (550, math.inf, [200] * 3),  # 600 is nearer 550 than 400
+        (450, math.inf, [200] * 2),
+        (1, math.inf, [200]),  # one at least
+        (1000, 500, [200] * 3),  # the budget's end: past it by the episode under way only
+        (900, 1000, [200] * 5),  # 800 is nearer, but would leave a batch of 200 after it
+    ]:
+        batch = pca.collect_episodes(
+            vector_env, agent, "cpu", 100, rng, max_steps=max_steps, num_steps=num_steps
+        )
+        assert batch["episode_lengths"].tolist() == lengths, (num_steps, max_steps)
+        assert batch["valid"].sum() == sum(lengths)
+
+
+@pytest.mark.parametrize(
+    "env_id, num_envs, episode", [("Pendulum-v1", 1, 200), ("Pendulum-v1", 2, 200),
+                                  ("HalfCheetah-v5", 1, 1000)],
+)  # fmt: skip
+def test_batches_fit_the_episodes_and_the_budget_is_overshot_by_one_episode_an_env(
+    env_id, num_envs, episode, tmp_path
+):
+    num_steps, budget = 2 * episode, 5 * episode + 1
+    result = run_in_process(
+        "ppo_continuous_action.py", "--env-id", env_id, "--num-envs", str(num_envs),
+        "--num-steps", str(num_steps), "--total-timesteps", str(budget), "--num-minibatches",
+        "4", "--update-epochs", "1", "--hidden-size", "8", "--eval-episodes", "1",
+        "--runs-dir", str(tmp_path),
+    )  # fmt: skip
+    updates = [step for step, _ in read_scalars(result.summary["run_dir"])["losses/policy_loss"]]
+    assert updates[0] == num_steps  # from the first batch on, not num_steps / 20 episodes
+    assert budget <= result.summary["env_steps"] <= budget + num_envs * episode
+    assert result.summary["env_steps"] == updates[-1]
+
+
 def test_bad_input_is_one_clear_line(tmp_path):
     cases = [
         (
@@ -128,6 +167,8 @@ def test_bad_input_is_one_clear_line(tmp_path):
             ["needs Box observations and Box actions", "CartPole-v1", "Discrete"],
         ),
         (["--num-steps", "0"], ["--num-steps must be at least 1"]),
+        (["--num-envs", "5", "--num-steps", "4"], ["--num-envs must be <= --num-steps"]),
+        (["--num-envs", "100000", "--num-steps", "100000"], ["--num-envs must be <= 1024"]),
         (["--seed", "4294967296"], ["--seed must be in [0, 2**32 - 1]"]),
         (["--learning-rate", "nan"], ["--learning-rate must be a finite number"]),
         (["--load-model", "missing.pt"], ["no such file"]),
