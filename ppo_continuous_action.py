@@ -276,14 +276,14 @@ def collect_episodes(
     vector_env, agent, device, num_episodes: int, rng, greedy=False, max_steps=math.inf,
     num_steps=math.inf,
 ) -> dict:  # fmt: skip
-    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled with
-    `rng`, or greedy; fewer where the batch reaches `max_steps` samples (the budget left) or
-    comes nearest `num_steps` first (and leaves `num_steps / 2` of the budget at least): an env
-    whose episode ends then starts no other, each finishes the one it is in. Returns per-step
-    arrays of shape (steps, num_envs): obs, actions, rewards, next_obs, terminations (a terminal
-    state reached), dones (last step of an episode, terminated or truncated) and valid (a real
-    sample), plus each episode's return, length, success and end step (the number of samples in
-    the batch when it ended).
+    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled
+    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
+    rewards, next_obs, terminations (a terminal state reached), dones (last step of an episode,
+    terminated or truncated) and valid (a real sample), plus each episode's return, length,
+    success and end step (the number of samples in the batch when it ended).
+    Fewer where the batch reaches `max_steps` samples (the budget left) first, or comes nearest
+    `num_steps` (leaving `num_steps / 2` of the budget at least): an env whose episode ends
+    then starts no other, each finishes the one it is in.
     """
     action_space, num_envs = vector_env.single_action_space, vector_env.num_envs
     actor = numpy_actor(agent)  # the policy does not change while a batch is collected

@@ -188,12 +188,12 @@ def sample_actions(cdf: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def collect_episodes(
     vector_env, agent, device, num_episodes: int, rng, greedy=False, max_steps=math.inf
 ) -> dict:
-    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled with
-    `rng`, or greedy; fewer where the batch reaches `max_steps` samples (the budget left) first:
-    an env whose episode ends then starts no other, each finishes the one it is in. Returns
-    per-step arrays of shape (steps, num_envs): obs, actions, rewards, dones (last step of an
-    episode) and valid (a real sample), plus each episode's return, length, success and end step
-    (the number of samples in the batch when it ended).
+    """Run `num_episodes` whole episodes from a reset, with the agent's policy sampled
+    with `rng`, or greedy. Returns per-step arrays of shape (steps, num_envs): obs, actions,
+    rewards, dones (last step of an episode) and valid (a real sample), plus each episode's
+    return, length, success and end step (the number of samples in the batch when it ended).
+    Fewer where the batch reaches `max_steps` samples (the budget left) first: an env whose
+    episode ends then starts no other, each finishes the one it is in.
     """
     obs_space, num_envs = vector_env.single_observation_space, vector_env.num_envs
     # The policy does not change while a batch is collected: for Discrete observations every
