@@ -351,7 +351,7 @@ def test_a_kill_while_saving_leaves_no_part_and_a_truncated_file_is_named(tmp_pa
 
     save = torch.save
     monkeypatch.setattr(torch, "save", killed_saving)
-    flags = ["--env-id", "FrozenLake-v1", "--total-timesteps", "300", "--learning-starts", "100",
+    flags = ["--env-id", "FrozenLake-v1", "--total-timesteps", "300", "--learning-starts", "200",
              "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path)]  # fmt: skip
     result = run_in_process("dqn.py", *flags, check=False)
     assert result.returncode == 130 and "interrupted at global_step=300" in result.stderr
@@ -371,7 +371,7 @@ def test_a_full_disk_at_the_save_is_one_line_and_no_part_of_a_file(tmp_path, mon
     monkeypatch.setattr(os, "fsync", full)
     result = run_in_process(
         "dqn.py", "--env-id", "FrozenLake-v1", "--total-timesteps", "300", "--learning-starts",
-        "100", "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path), check=False,
+        "200", "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path), check=False,
     )  # fmt: skip
     assert_user_error(result, "q_network.pt: No space left on device (it needs 0.0", "MB free)")
     (run_dir,) = tmp_path.iterdir()

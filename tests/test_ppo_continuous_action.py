@@ -203,12 +203,12 @@ def test_a_dataset_on_a_full_disk_is_one_line_saying_what_it_needs(tmp_path, mon
 
 
 def test_a_full_disk_where_the_logs_go_still_saves_the_dataset(tmp_path, monkeypatch):
-    fill_disk_after(monkeypatch, 3000)  # the event file fills it; the data go elsewhere
+    fill_disk_after(monkeypatch, 4500)  # the event file fills it after the first batches
     monkeypatch.setattr(os, "fsync", lambda fd: None)  # ... onto another disk
     path = tmp_path / "data.pkl"
     result = run_in_process(
-        "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "1000",
-        "--num-steps", "400", "--eval-episodes", "2", "--save-dataset", str(path),
+        "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "3000",
+        "--num-steps", "200", "--eval-episodes", "2", "--save-dataset", str(path),
         "--runs-dir", str(tmp_path / "runs"), check=False,
     )  # fmt: skip
     assert result.returncode == 1 and "Traceback" not in result.stderr
