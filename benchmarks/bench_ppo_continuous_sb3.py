@@ -11,6 +11,11 @@ frozen) on an eval env seeded 10,000 + seed, through the same code, `envs.evalua
 are those episodes' mean return, its D4RL-normalised score and the training seconds.
 
     python benchmarks/bench_ppo_continuous_sb3.py [--seeds 0 1] [--timesteps 1000000]
+        [--tensorboard-log DIR]
+
+With --tensorboard-log, SB3 logs its training to DIR/Hopper-v5/sb3_ppo_zoo_N (SB3's layout,
+which eval_stats.py and benchmarks/plot_learning_curves.py read) beside ours in --runs-dir, so
+that both learning curves can be drawn in one picture.
 
 Needs `pip install stable-baselines3==2.9.2` (requirements-dev.txt).
 """
@@ -45,7 +50,7 @@ def d4rl_score(episode_return: float) -> float:
     return 100 * (episode_return + 20.272305) / (3234.3 + 20.272305)
 
 
-def run_sb3(seed: int, timesteps: int) -> tuple[float, float]:
+def run_sb3(seed: int, timesteps: int, tensorboard_log: str | None) -> tuple[float, float]:
     """Train SB3's PPO (zoo settings); return the greedy mean and the training seconds."""
     import torch
     from stable_baselines3 import PPO
@@ -58,10 +63,11 @@ def run_sb3(seed: int, timesteps: int) -> tuple[float, float]:
         log_std_init=-2, ortho_init=False, activation_fn=torch.nn.ReLU,
         net_arch=dict(pi=[256, 256], vf=[256, 256]),
     )  # fmt: skip
+    log = tensorboard_log and os.path.join(tensorboard_log, "Hopper-v5")
     model = PPO("MlpPolicy", vec_env, seed=seed, device="cpu", policy_kwargs=policy_kwargs,
-                **SB3_SETTINGS)  # fmt: skip
+                tensorboard_log=log, **SB3_SETTINGS)  # fmt: skip
     started = time.perf_counter()
-    model.learn(timesteps)
+    model.learn(timesteps, tb_log_name="sb3_ppo_zoo")
     seconds = time.perf_counter() - started
     vec_env.training = False  # the statistics frozen, as the evaluation of ours
 
@@ -88,13 +94,15 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--timesteps", type=int, default=1_000_000)
     parser.add_argument("--runs-dir", default=str(ROOT / "runs" / "ppo_continuous_sb3"))
+    parser.add_argument("--tensorboard-log", help="SB3's TensorBoard folder (default: none)")
     options = parser.parse_args()
     print(f"{time.strftime('%Y-%m-%d %H:%M')}, {options.timesteps} steps, flags: {OURS_FLAGS}")
     rows = []
     for seed in options.seeds:
         for name, run in [("SB3 PPO (zoo)", run_sb3), ("ppo_continuous_action.py", run_ours)]:
             args = (seed, options.timesteps)
-            mean, seconds = run(*args) if run is run_sb3 else run(*args, Path(options.runs_dir))
+            extra = options.tensorboard_log if run is run_sb3 else Path(options.runs_dir)
+            mean, seconds = run(*args, extra)
             rows.append(
                 f"| {name} | {seed} | {mean:.1f} | {d4rl_score(mean):.1f} | {seconds:.0f} | "
                 f"{options.timesteps / seconds:.0f} |"
