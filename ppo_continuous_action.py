@@ -322,7 +322,7 @@ def collect_episodes(
             # further from num_steps than the batch is now (the episode count nearest it),
             # unless the budget left after it would be a batch of less than num_steps / 2
             nearest = samples + mean_length / 2 >= num_steps
-            if samples >= max_steps or nearest and max_steps - samples >= num_steps / 2:
+            if samples >= max_steps or (nearest and max_steps - samples >= num_steps / 2):
                 remaining[dones] = 0
             active = remaining > 0
         fresh = ~ended

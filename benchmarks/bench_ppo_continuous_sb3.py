@@ -99,10 +99,11 @@ if __name__ == "__main__":
     print(f"{time.strftime('%Y-%m-%d %H:%M')}, {options.timesteps} steps, flags: {OURS_FLAGS}")
     rows = []
     for seed in options.seeds:
-        for name, run in [("SB3 PPO (zoo)", run_sb3), ("ppo_continuous_action.py", run_ours)]:
-            args = (seed, options.timesteps)
-            extra = options.tensorboard_log if run is run_sb3 else Path(options.runs_dir)
-            mean, seconds = run(*args, extra)
+        for name, run, log_dir in [
+            ("SB3 PPO (zoo)", run_sb3, options.tensorboard_log),
+            ("ppo_continuous_action.py", run_ours, Path(options.runs_dir)),
+        ]:
+            mean, seconds = run(seed, options.timesteps, log_dir)
             rows.append(
                 f"| {name} | {seed} | {mean:.1f} | {d4rl_score(mean):.1f} | {seconds:.0f} | "
                 f"{options.timesteps / seconds:.0f} |"
