@@ -37,13 +37,15 @@ class Args:
     """draw only these algorithms (exp names, SB3's tb_log_names; default: every one found)"""
     title: str | None = None
     """the picture's title (default: the env id and the budget)"""
+    max_steps: int | None = None
+    """draw only the points up to this env step (default: all of them)"""
     out: str = "learning_curves.png"
     """the PNG written"""
     seed: int = 1
     """seed of the bootstrap bands"""
 
 
-def curves_of(inputs, env_id, default_tag, algorithms):
+def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
     """(label, tag) -> [(steps, values) per seed], and lines saying what was left out."""
     groups, notes = {}, []
     for given in inputs:
@@ -64,7 +66,13 @@ def curves_of(inputs, env_id, default_tag, algorithms):
             if tag not in scalars:
                 notes.append(f"{run.path}: left out (no {tag} scalars)")
                 continue
-            groups.setdefault((run.algorithm, tag), []).append(scalars[tag])
+            steps, values = scalars[tag]
+            if max_steps is not None:  # a long run drawn beside a short one: its first part
+                steps, values = steps[steps <= max_steps], values[steps <= max_steps]
+                if not len(steps):
+                    notes.append(f"{run.path}: left out (no {tag} point by step {max_steps:,})")
+                    continue
+            groups.setdefault((run.algorithm, tag), []).append((steps, values))
     if not groups:
         raise SystemExit(f"error: no {env_id} runs with the tags asked for in {', '.join(inputs)}")
     return groups, notes
@@ -72,7 +80,9 @@ def curves_of(inputs, env_id, default_tag, algorithms):
 
 if __name__ == "__main__":
     args = tyro.cli(Args, description=__doc__)
-    groups, notes = curves_of(args.inputs, args.env_id, args.tag, args.algorithms)
+    if args.max_steps is not None and args.max_steps < 1:
+        raise SystemExit("error: --max-steps must be at least 1")
+    groups, notes = curves_of(args.inputs, args.env_id, args.tag, args.algorithms, args.max_steps)
     labels = {
         key: key[0] if [k[0] for k in groups].count(key[0]) == 1 else " ".join(key)
         for key in groups

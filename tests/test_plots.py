@@ -86,6 +86,25 @@ def test_learning_curves_without_matching_runs_is_one_error_line(runs, tmp_path)
     assert not (tmp_path / "x.png").exists()
 
 
+def test_max_steps_draws_the_first_part_of_the_longer_runs(runs, tmp_path):
+    result = run_in_process(
+        CURVES,
+        str(runs / "ours"),
+        f"{runs / 'sb3/Hopper-v5'}=rollout/ep_rew_mean",
+        "--max-steps",
+        "500",
+        "--out",
+        str(tmp_path / "curves.png"),
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    ours = "ppo_continuous_action: charts/episodic_return, 3 runs, steps up to 500, last point 51.0"
+    assert ours in result.stdout  # 50, 51 and 52 at step 500: their IQM
+    assert "PPO: rollout/ep_rew_mean, 2 runs, steps up to 500, last point 50.0" in result.stdout
+    result = run_in_process(CURVES, str(runs / "ours"), "--max-steps", "0", check=False)
+    assert result.returncode == 1 and result.stderr == "error: --max-steps must be at least 1\n"
+
+
 def test_conditioning_from_run_folders_and_recorded_points(runs, tmp_path):
     out = tmp_path / "dt.png"
     result = run_in_process(
