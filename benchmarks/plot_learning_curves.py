@@ -108,7 +108,7 @@ if __name__ == "__main__":
         longest = max(longest, last_step)
         final = lines[0][1][-1] if len(lines) == 1 else None
         print(
-            f"{label}: {tag}, {len(curves)} runs, steps up to {last_step:,}"
+            f"{label}: {tag}, {len(curves)} run{'s' * (len(curves) > 1)}, steps up to {last_step:,}"
             + ("" if final is None else f", last point {final:.1f}")
         )
     ax.set_xlabel("environment steps")
