@@ -68,8 +68,9 @@ def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
                 continue
             steps, values = scalars[tag]
             if max_steps is not None:  # a long run drawn beside a short one: its first part
-                steps, values = steps[steps <= max_steps], values[steps <= max_steps]
-                if not len(steps):
+                kept = steps <= max_steps
+                steps, values = steps[kept], values[kept]
+                if not kept.any():
                     notes.append(f"{run.path}: left out (no {tag} point by step {max_steps:,})")
                     continue
             groups.setdefault((run.algorithm, tag), []).append((steps, values))
