@@ -64,7 +64,7 @@ class Args:
     total_timesteps: int | None = 1_000_000
     """training environment steps (the run ends with whichever budget runs out first)"""
     learning_rate: float = 1e-3
-    """the learning rate of the actor's and the critics' Adam (the TD3 paper's; CleanRL's 3e-4)"""
+    """the learning rate of the Adam optimizer"""
     buffer_size: int = 1_000_000
     """the replay memory buffer size"""
     gamma: float = 0.99
