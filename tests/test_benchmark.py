@@ -562,8 +562,8 @@ OFF_POLICY = ("td3_continuous_action.py", "sac_continuous_action.py")
 
 
 def repository_with_stand_ins(tmp_path: Path) -> Path:
-    """A copy of benchmark.py and eval_stats.py beside stand-ins named as scripts the
-    repository does not hold yet: benchmark finds scripts beside itself."""
+    """A copy of benchmark.py and eval_stats.py beside quick stand-ins named as the off-policy
+    scripts (a real run is minutes): benchmark finds scripts beside itself."""
     repo = tmp_path / "repo"
     repo.mkdir()
     for name in ("benchmark.py", "eval_stats.py"):
