@@ -77,7 +77,7 @@ class Args:
     """the std of the noise on the target action (target policy smoothing), times the scale"""
     exploration_noise: float = 0.1
     """the std of the Gaussian noise on the actor's action while training, times the scale"""
-    learning_starts: int = 25_000
+    learning_starts: int = 1000
     """timestep to start learning"""
     policy_frequency: int = 2
     """critic updates per update of the actor and of the target networks (delayed updates)"""
