@@ -78,7 +78,7 @@ class Args:
     exploration_noise: float = 0.1
     """the std of the Gaussian noise on the actor's action while training, times the scale"""
     learning_starts: int = 1000
-    """timestep to start learning"""
+    """timestep to start learning (HalfCheetah and Ant: 10000, as the TD3 paper)"""
     policy_frequency: int = 2
     """critic updates per update of the actor and of the target networks (delayed updates)"""
     noise_clip: float = 0.5
