@@ -296,13 +296,12 @@ class Interrupted(KeyboardInterrupt):
 
 
 class Interrupts:
-    """SIGINT and SIGTERM as Interrupted in the main thread, once `catch` has been called;
-    `signum` keeps the first, for the exit status. Inside `held()` one is kept back until the
-    block ends: a run being started is recorded before the interrupt, so it is ended too, not
-    left running."""
+    """SIGINT and SIGTERM as Interrupted in the main thread, once `catch` has been called.
+    Inside `held()` one is kept back until the block ends: a run being started is recorded
+    before the interrupt, so it is ended too, not left running."""
 
     def __init__(self):
-        self.holding, self.held_signum, self.signum = False, None, None
+        self.holding, self.held_signum = False, None
 
     def catch(self) -> None:
         for name in (signal.SIGINT, signal.SIGTERM):
@@ -312,7 +311,6 @@ class Interrupts:
         # A second Ctrl-C must not cut short the ending of the runs that are going.
         for name in (signal.SIGINT, signal.SIGTERM):
             signal.signal(name, signal.SIG_IGN)
-        self.signum = signum
         if self.holding:
             self.held_signum = signum
             return
@@ -720,7 +718,6 @@ if __name__ == "__main__":
                     (Job("-", "eval_stats.py", -1, command), returncode, stats_log, output)
                 )
     except KeyboardInterrupt:  # Interrupted, or the KeyboardInterrupt ray.wait makes of it
-        signum = INTERRUPTS.signum or signal.SIGINT
         if sweep_dir is None:
             print("interrupted before any run started", file=sys.stderr)
         elif finished == len(jobs):
@@ -747,7 +744,9 @@ if __name__ == "__main__":
             )
             if run_dirs:
                 statistics(run_dirs, summaries, sweep_dir, args.stats_reps)
-        raise SystemExit(128 + signum) from None
+        # 130 after SIGINT and SIGTERM alike, as every script exits: a sweep that stopped
+        # where it was asked to, its logs and table written, not a process the signal killed.
+        raise SystemExit(130) from None
     for job, returncode, log, output in failures:
         tail = "\n    ".join(output.strip().splitlines()[-5:])
         status = f"exit {returncode}" if returncode else "exit 0 without a summary line"

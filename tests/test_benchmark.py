@@ -439,7 +439,7 @@ def test_an_interrupt_stops_the_sweep(tmp_path, sig):
         time.sleep(0.01)
     os.kill(sweep.pid, sig)
     stdout, stderr = sweep.communicate(timeout=300)
-    assert sweep.returncode == 128 + sig
+    assert sweep.returncode == 130  # after SIGTERM too, as the scripts exit (not 143)
     (sweep_dir,) = runs.glob("_benchmark__*")
     logs = sweep_dir / "logs"
     assert stderr.strip() == (
