@@ -549,6 +549,28 @@ def add_gif(writer, tag: str, frames: list[np.ndarray], step: int, fps: float) -
         writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 
 
+def allocate(make, needed: int, what: str):
+    """`make()`, which allocates `needed` bytes (`what`), or one error line, before the run
+    starts, where that is more memory than is available (Linux's MemAvailable) or than this
+    process may take (`ulimit -v`). NumPy reserves a large array at once but takes its pages
+    as it fills: past the memory it would fail, or be killed, hours into the run."""
+    available = None
+    with contextlib.suppress(OSError, KeyError, ValueError):  # not Linux: the limit alone
+        with open("/proc/meminfo") as meminfo:
+            fields = dict(line.split(":", 1) for line in meminfo)
+        available = int(fields["MemAvailable"].split()[0]) * 1024
+    if available is None or needed <= available:
+        with contextlib.suppress(MemoryError):
+            return make()
+    line = f"error: {what} needs {needed / 1e6:,.0f} MB of memory; "
+    if available is None:
+        raise SystemExit(line + "this process could not allocate it")
+    line += f"{available / 1e6:,.0f} MB are available"
+    raise SystemExit(
+        line + (", but not to this process (ulimit -v?)" if needed <= available else "")
+    )
+
+
 @contextlib.contextmanager
 def signals_held():
     """SIGINT and SIGTERM that come inside the block wait for its end, then act as they would
