@@ -18,7 +18,9 @@ Inputs: folders, searched recursively (symlinks followed), and CSV score tables:
 
 Scores: --tag names the scalar (default eval/episodic_return; a run without it, killed or
 partial, is left out as unfinished, or with --include-unfinished-runs scored from
-charts/episodic_return and marked in the tables); --score turns a run's values into a number:
+charts/episodic_return and marked in the tables; whatever the tag, a run whose event file was
+cut short is unfinished too, scored from the records before the cut); --score turns values
+into a number:
   last-eval  mean of the values logged at the tag's last step: the final evaluation
   mean       mean of all values
   last-n     mean of the last --last-n values (giving --last-n alone means --score last-n)
@@ -29,6 +31,13 @@ charts/episodic_return and marked in the tables); --score turns a run's values i
 Normalised score = 100 * (score - random) / (expert - random), by env id whatever the tag
 (built in: WindyGrid-v0, CartPole-v1, Hopper-v5; --random-score / --expert-score add more).
 An env id's Gymnasium module prefix is dropped: envs:WindyGrid-v0 is the task WindyGrid-v0.
+
+Diverged runs count as failures: a policy that outputs NaN is no better than a random one. A
+run that logs charts/diverged (whatever else it logs), or whose score is NaN or infinite, is
+scored at its task's random-policy reference (normalised score 0) and marked in the tables. A
+task without a random reference cannot score it honestly: it is left out and named (give
+--random-score and --expert-score to count it); --skip-diverged-runs leaves every diverged run
+out, listed as skipped.
 
 Output: stats.json, scores.csv and the plots in --out; by default _stats in the deepest folder
 holding every input, or beside the run folder when that is a run: never inside a run. A call
@@ -53,6 +62,7 @@ import os
 import re
 import struct
 import zlib
+from collections import Counter
 from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -96,7 +106,9 @@ class Args:
     include_eval_runs: bool = False
     """also score re-evaluation runs (`...-eval` folders, written by --load-model)"""
     include_unfinished_runs: bool = False
-    """also score unfinished runs (no eval/episodic_return), from training returns, marked"""
+    """also score unfinished runs (no eval/episodic_return, or a cut event file), marked"""
+    skip_diverged_runs: bool = False
+    """leave diverged runs out, listed as skipped, instead of scoring them at the random score"""
     reps: int = 50_000
     """bootstrap resamples per confidence interval"""
     seed: int = 1
@@ -133,6 +145,9 @@ BUILTIN_REFERENCES = {
 EVAL_TAG = "eval/episodic_return"
 TRAIN_TAG = "charts/episodic_return"
 SUCCESS_TAG = "eval/success_rate"
+# Logged (value 1.0, at the global step of the first non-finite loss or return) by a script
+# whose training diverged, before it exits.
+DIVERGED_TAG = "charts/diverged"
 METRICS = ("iqm", "mean", "median", "optimality_gap")
 METRIC_LABELS = {
     "iqm": "IQM",
@@ -468,13 +483,16 @@ class ScoredRun:
     """(steps, values) of the learning curve"""
     curve_tag: str = TRAIN_TAG
     unfinished: bool = False
-    """scored from training returns: it has no final evaluation (killed, partial)"""
+    """it has no final evaluation, or its event file was cut short (killed, partial)"""
+    diverged: bool = False
+    """scored at its task's random score: its training diverged (NaN)"""
 
 
 def run_score(
     scalars: dict, tag: str | None, score: str = "auto", last_n: int = LAST_N
 ) -> tuple[float, str]:
-    """A run's score and the tag it came from; LookupError with the reason when it has none."""
+    """A run's score (NaN or infinite where it diverged) and the tag it came from; LookupError
+    with the reason when it has none."""
     candidates = [tag] if tag else [EVAL_TAG, TRAIN_TAG]
     for name in candidates:
         if name not in scalars:
@@ -494,8 +512,6 @@ def run_score(
             result = values.max()
         else:
             result = values[steps == steps[-1]].mean()
-        if not math.isfinite(result):
-            raise LookupError(f"score from {name} is {result}")
         return float(result), name
     raise LookupError(f"no {' or '.join(candidates)} scalars")
 
@@ -507,13 +523,20 @@ def collect_runs(
     last_n: int = LAST_N,
     include_eval_runs: bool = False,
     include_unfinished_runs: bool = False,
+    references: dict[str, tuple[float, float]] = BUILTIN_REFERENCES,
+    skip_diverged_runs: bool = False,
 ) -> tuple[list[ScoredRun], list[dict], list[str]]:
     """Score every run; runs without a score are listed as skipped with the reason.
 
-    Without --tag, a run without eval/episodic_return never reached its final evaluation
-    (killed, or still going): its training returns come from an earlier, weaker policy, so it
-    is skipped as unfinished (`"unfinished": True`) unless include_unfinished_runs scores it
-    from them, marked."""
+    Unfinished runs are skipped (`"unfinished": CAUSE`) unless include_unfinished_runs scores
+    them from what they logged, marked: without --tag, a run without eval/episodic_return never
+    reached its final evaluation (killed, or still going) and its training returns come from an
+    earlier, weaker policy; whatever the tag, a run whose event file was cut short (killed
+    mid-write) may lack the end of what it logged (8 of its 10 evaluation episodes).
+
+    A diverged run (it logs charts/diverged, or its score is NaN or infinite) is a failure,
+    scored at its task's random score and marked; it is skipped (`"diverged": True`) where the
+    task has no random score, or with skip_diverged_runs."""
     runs, skipped, notes, tags_seen = [], [], [], set()
     for folder in folders:
         if folder.reevaluation and not include_eval_runs:
@@ -522,10 +545,14 @@ def collect_runs(
             )
             skipped.append({"run_dir": str(folder.path), "reason": reason})
             continue
+        cuts = []  # a note for each of the run's event files that was cut short
         try:
-            scalars = read_run_scalars(folder.path, notes)
+            scalars = read_run_scalars(folder.path, cuts)
             tags_seen |= set(scalars)
-            value, source = run_score(scalars, tag, score, last_n)
+            if DIVERGED_TAG in scalars:  # whatever else it logs (NaN, returns of a policy)
+                value, source = math.nan, DIVERGED_TAG
+            else:
+                value, source = run_score(scalars, tag, score, last_n)
         except CorruptEventFile as error:
             skipped.append({"run_dir": str(folder.path), "reason": f"corrupt event file: {error}"})
             continue
@@ -535,14 +562,54 @@ def collect_runs(
         except LookupError as error:
             skipped.append({"run_dir": str(folder.path), "reason": str(error.args[0])})
             continue
-        unfinished = not tag and source == TRAIN_TAG
+        finally:
+            notes += cuts  # whatever becomes of the run
+        diverged = not math.isfinite(value)
+        if diverged:  # a policy that outputs NaN is no better than a random one
+            divergence = (
+                f"diverged at global_step={scalars[DIVERGED_TAG][0][0]} ({DIVERGED_TAG})"
+                if source == DIVERGED_TAG
+                else f"diverged: its score from {source} is {value}"
+            )
+            env_id = folder.env_id
+            if env_id not in references:
+                why = (
+                    f"{env_id} has no random score to count it at (give --random-score "
+                    f"{env_id}=X and --expert-score {env_id}=Y)"
+                )
+            elif skip_diverged_runs:
+                why = "--skip-diverged-runs"
+            else:
+                why, value = None, references[env_id][0]
+            if why:
+                skipped.append(
+                    {
+                        "run_dir": str(folder.path),
+                        "reason": f"{divergence}, left out: {why}",
+                        "diverged": True,
+                        "env_id": env_id,
+                        "algorithm": folder.algorithm,
+                    }
+                )
+                continue
+        no_evaluation = not tag and source == TRAIN_TAG
+        unfinished = not diverged and (no_evaluation or bool(cuts))
         if unfinished and not include_unfinished_runs:
-            reason = f"unfinished: no {EVAL_TAG} (killed or partial?)"
-            skipped.append({"run_dir": str(folder.path), "reason": reason, "unfinished": True})
+            if no_evaluation:
+                cause = f"no {EVAL_TAG}: killed or partial?"
+                reason = f"unfinished: no {EVAL_TAG} (killed or partial?)"
+            else:
+                cause = "an event file cut short: killed mid-write?"
+                reason = "unfinished: " + "; ".join(cuts)
+            skipped.append({"run_dir": str(folder.path), "reason": reason, "unfinished": cause})
             continue
-        success = scalars.get(SUCCESS_TAG)
+        success = None if diverged else scalars.get(SUCCESS_TAG)
         # The evaluation block is indexed by episode, not env step: curves come from training.
-        curve_tag = TRAIN_TAG if source == EVAL_TAG else source
+        curve_tag = TRAIN_TAG if tag in (None, EVAL_TAG) else tag
+        curve = scalars.get(curve_tag)
+        if curve is not None:  # a diverged run's last returns may be NaN: its finite points
+            finite = np.isfinite(curve[1])
+            curve = (curve[0][finite], curve[1][finite]) if finite.any() else None
         runs.append(
             ScoredRun(
                 env_id=folder.env_id,
@@ -552,15 +619,17 @@ def collect_runs(
                 score=value,
                 tag=source,
                 success_rate=None if success is None else float(success[1][-1]),
-                curve=scalars.get(curve_tag),
+                curve=curve,
                 curve_tag=curve_tag,
                 unfinished=unfinished,
+                diverged=diverged,
             )
         )
     if tag and tags_seen and tag not in tags_seen:
         shown = ", ".join(sorted(tags_seen)[:12]) + (", ..." if len(tags_seen) > 12 else "")
         raise SystemExit(f"error: no run logs --tag {tag}; the runs log: {shown}")
-    included = [run.origin for run in runs if run.unfinished]
+    # Runs included for a cut file are named by its note; these lack the final evaluation.
+    included = [run.origin for run in runs if run.unfinished and not tag and run.tag == TRAIN_TAG]
     if included:
         notes.append(
             f"{len(included)} unfinished runs (no {EVAL_TAG}: killed or partial?) are scored "
@@ -656,7 +725,15 @@ def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> l
         origin = f"{path} line {line}"
         runs.append(
             ScoredRun(
-                values["env_id"], values["algorithm"], seed, origin, value, cells.get("tag", "")
+                values["env_id"],
+                values["algorithm"],
+                seed,
+                origin,
+                value,
+                cells.get("tag", ""),
+                # scores.csv's own marks: read back, it says what it held
+                unfinished=cells.get("unfinished") == "1",
+                diverged=cells.get("diverged") == "1",
             )
         )
     return runs
@@ -921,9 +998,16 @@ def analyse(
     reps: int,
     seed: int,
     tau: tuple[float, float] | None = None,
+    skipped: Sequence[dict] = (),
 ) -> tuple[dict, list[str]]:
-    """Everything stats.json holds (groups, aggregate, improvement, profile), and notes."""
+    """Everything stats.json holds (groups, aggregate, improvement, profile), and notes; a
+    group's row counts the diverged runs that skipped holds for want of a random score."""
     notes = []
+    left_out = Counter(
+        (entry["env_id"], entry["algorithm"])
+        for entry in skipped
+        if entry.get("diverged") and entry["env_id"] not in references
+    )
     members: dict[tuple[str, str], list[ScoredRun]] = {}
     for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm)):
         members.setdefault((run.env_id, run.algorithm), []).append(run)
@@ -968,13 +1052,19 @@ def analyse(
     groups = []
     for (env_id, algorithm), x in scores.items():
         metrics, degenerate = metric_entries(next(results))
-        rates = [r.success_rate for r in members[env_id, algorithm] if r.success_rate is not None]
+        group_runs = members[env_id, algorithm]
+        n_diverged = sum(run.diverged for run in group_runs)
+        rates = [r.success_rate for r in group_runs if r.success_rate is not None]
+        if rates:  # where the others log a success rate, a diverged run's is 0
+            rates += [0.0] * n_diverged
         groups.append(
             {
                 "env_id": env_id,
                 "algorithm": algorithm,
                 "n_runs": len(x),
-                "n_unfinished": sum(run.unfinished for run in members[env_id, algorithm]),
+                "n_unfinished": sum(run.unfinished for run in group_runs),
+                "n_diverged": n_diverged,
+                "n_diverged_left_out": left_out[env_id, algorithm],
                 "metrics": metrics,
                 "degenerate_interval": degenerate,
                 "scale": "raw",
@@ -990,6 +1080,9 @@ def analyse(
                 "n_runs": sum(len(scores[env_id, algorithm]) for env_id in covered),
                 "n_unfinished": sum(
                     run.unfinished for env_id in covered for run in members[env_id, algorithm]
+                ),
+                "n_diverged": sum(
+                    run.diverged for env_id in covered for run in members[env_id, algorithm]
                 ),
                 "tasks": covered,
                 "metrics": metrics,
@@ -1011,9 +1104,16 @@ def analyse(
         )
     for env_id in tasks:
         if env_id not in references:
+            diverged = sum(n for (env, _), n in left_out.items() if env == env_id)
             notes.append(
                 f"{env_id} has no normalisation reference (add --random-score {env_id}=... "
                 f"--expert-score {env_id}=...): raw scores only, left out of the aggregate"
+                + (
+                    f"; {diverged} diverged run{'s' if diverged > 1 else ''} left out too (a "
+                    "diverged run counts at the random score)"
+                    if diverged
+                    else ""
+                )
             )
     if len({tuple(entry["tasks"]) for entry in aggregate}) > 1:
         notes.append(
@@ -1186,17 +1286,25 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def runs_cell(entry: dict) -> str:
-    """The number of runs, and how many of them are unfinished (--include-unfinished-runs)."""
-    unfinished = entry.get("n_unfinished", 0)
-    return f"{entry['n_runs']} ({unfinished} unfinished)" if unfinished else str(entry["n_runs"])
+def run_marks(entry: dict) -> str:
+    """What a row holds besides finished runs, for its runs cell and plot label: unfinished runs
+    (--include-unfinished-runs), diverged ones (at the random score), and diverged ones left out
+    for want of one: " (1 unfinished, 1 diverged)", or ""."""
+    marks = [
+        f"{entry[key]} {word}"
+        for key, word in (("n_unfinished", "unfinished"), ("n_diverged", "diverged"))
+        if entry.get(key)
+    ]
+    if entry.get("n_diverged_left_out"):
+        marks.append(f"+{entry['n_diverged_left_out']} diverged, left out: no random score")
+    return f" ({', '.join(marks)})" if marks else ""
 
 
 def metric_cells(entry: dict) -> list[str]:
     m = entry["metrics"]
     return [
         entry["algorithm"],
-        runs_cell(entry),
+        f"{entry['n_runs']}{run_marks(entry)}",
         with_interval(m["iqm"]),
         with_interval(m["mean"]),
         fmt(m["median"]["point"]),
@@ -1239,12 +1347,16 @@ def report(stats: dict, references: dict, reps: int, seed: int) -> str:
         lines = [
             f"- {s['run_dir']}: {s['reason']}" for s in stats["skipped"] if not s.get("unfinished")
         ]
-        unfinished = [s["run_dir"] for s in stats["skipped"] if s.get("unfinished")]
-        if unfinished:  # one line however many: a sweep stopped early leaves many
+        unfinished: dict[str, list[str]] = {}
+        for s in stats["skipped"]:
+            if s.get("unfinished"):
+                unfinished.setdefault(s["unfinished"], []).append(s["run_dir"])
+        # One line per cause however many runs: a sweep stopped early leaves many.
+        for cause, run_dirs in unfinished.items():
             lines.append(
-                f"- {len(unfinished)} unfinished run{'s' if len(unfinished) > 1 else ''} (no "
-                f"{EVAL_TAG}: killed or partial?), left out; --include-unfinished-runs scores "
-                f"them from their training returns, marked: " + ", ".join(unfinished)
+                f"- {len(run_dirs)} unfinished run{'s' if len(run_dirs) > 1 else ''} ({cause}), "
+                "left out; --include-unfinished-runs scores them from what they logged, marked: "
+                + ", ".join(run_dirs)
             )
         parts.append("\n".join(lines))
     if stats["notes"]:
@@ -1265,16 +1377,16 @@ def write_whole(path: Path, write: Callable[[Path], object]) -> None:
 
 
 def write_scores_csv(runs: Sequence[ScoredRun], path: Path) -> None:
-    """Every run's score and the tag it came from: itself a score table eval_stats reads."""
+    """Every run's score, the tag it came from and whether it is unfinished or diverged (1 or
+    0): itself a score table eval_stats reads, marks included."""
 
     def write(partial):
         with open(partial, "w", newline="") as file:
             writer = csv.writer(file)
-            writer.writerow([*CSV_COLUMNS, "tag", "origin"])
+            writer.writerow([*CSV_COLUMNS, "tag", "unfinished", "diverged", "origin"])
             for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, r.origin)):
-                writer.writerow(
-                    [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag, run.origin]
-                )
+                scored = [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag]
+                writer.writerow([*scored, int(run.unfinished), int(run.diverged), run.origin])
 
     write_whole(path, write)
 
@@ -1365,9 +1477,7 @@ def draw_interval_rows(ax, labels, estimates, colors) -> None:
 def plot_intervals(entries: list[dict], title: str, path: Path, colors: dict) -> Path:
     """IQM, mean, median and optimality gap of each algorithm with its 95% interval."""
     labels = [
-        e["algorithm"]
-        + (" (1 run)" if e["degenerate_interval"] else "")
-        + (f" ({e['n_unfinished']} unfinished)" if e.get("n_unfinished") else "")
+        e["algorithm"] + (" (1 run)" if e["degenerate_interval"] else "") + run_marks(e)
         for e in entries
     ]
     figure, axes = new_figure(len(METRICS), 13, 1.5 + 0.45 * len(entries), left=label_room(labels))
@@ -1552,11 +1662,6 @@ def validate(args: Args) -> dict[str, tuple[float, float]]:
         raise SystemExit(f"error: --reps must be at least 1, got {args.reps}")
     if args.last_n is not None and args.last_n < 1:
         raise SystemExit(f"error: --last-n must be at least 1, got {args.last_n}")
-    if args.include_unfinished_runs and args.tag is not None:
-        raise SystemExit(
-            "error: --include-unfinished-runs goes without --tag: with --tag every run that logs "
-            "the tag is scored"
-        )
     if args.last_n is not None and args.score not in ("auto", "last-n"):
         raise SystemExit(
             f"error: --last-n {args.last_n} goes with --score last-n, not {args.score}"
@@ -1633,6 +1738,8 @@ if __name__ == "__main__":
             last_n,
             args.include_eval_runs,
             args.include_unfinished_runs,
+            references,
+            args.skip_diverged_runs,
         )
     for table in tables:
         runs += read_score_table(table, args.env_id, args.algorithm)
@@ -1643,14 +1750,13 @@ if __name__ == "__main__":
         raise SystemExit(
             f"error: none of the {len(skipped)} run folders has a score (see stdout)"
             + (
-                f"; {unfinished} of them unfinished (no {EVAL_TAG}): --include-unfinished-runs "
-                f"scores them from {TRAIN_TAG}"
+                f"; {unfinished} of them unfinished: --include-unfinished-runs scores them, marked"
                 if unfinished
                 else ""
             )
         )
 
-    stats, analysis_notes = analyse(runs, references, args.reps, args.seed, args.tau)
+    stats, analysis_notes = analyse(runs, references, args.reps, args.seed, args.tau, skipped)
     stats["skipped"] = skipped
     stats["notes"] = notes + duplicate_seed_notes(runs) + analysis_notes
     # Before stats.json is written: a learning curve whose runs share no steps adds a note.
@@ -1660,6 +1766,7 @@ if __name__ == "__main__":
         "tag": args.tag,
         "include_eval_runs": args.include_eval_runs,
         "include_unfinished_runs": args.include_unfinished_runs,
+        "skip_diverged_runs": args.skip_diverged_runs,
         "score": score,
         "last_n": last_n,
         "reps": args.reps,

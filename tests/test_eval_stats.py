@@ -21,8 +21,11 @@ from torch.utils.tensorboard import SummaryWriter
 import eval_stats as es
 
 
-def write_run(root, env_id, algorithm, seed, eval_returns=(), train_returns=(), success=None):
-    """A run folder as the project's scripts write it; returns its path."""
+def write_run(
+    root, env_id, algorithm, seed, eval_returns=(), train_returns=(), success=None, diverged_at=None
+):
+    """A run folder as the project's scripts write it; returns its path. A run that diverged
+    logs a NaN loss and charts/diverged at that step (and, stopped there, no evaluation)."""
     run_dir = Path(root) / f"{env_id}__{algorithm}__{seed}__{1700000000 + seed}"
     writer = SummaryWriter(str(run_dir))
     for episode, value in enumerate(train_returns):
@@ -31,6 +34,9 @@ def write_run(root, env_id, algorithm, seed, eval_returns=(), train_returns=(), 
         writer.add_scalar("eval/episodic_return", value, episode)
     if success is not None:
         writer.add_scalar("eval/success_rate", success, 0)
+    if diverged_at is not None:
+        writer.add_scalar("losses/qf1_loss", float("nan"), diverged_at)
+        writer.add_scalar("charts/diverged", 1.0, diverged_at)
     writer.add_scalar("charts/SPS", 1234.0, 10)
     writer.close()
     return run_dir
@@ -239,8 +245,9 @@ def test_run_score_sources_and_modes():
     assert es.run_score(scalars, "eval/episodic_return", "last-eval")[0] == 4.0
     with pytest.raises(LookupError, match="no eval/other"):
         es.run_score(scalars, "eval/other")
-    with pytest.raises(LookupError, match="nan"):
-        es.run_score({"eval/episodic_return": (np.arange(1), np.array([np.nan]))}, None)
+    # A NaN score is returned, not skipped: collect_runs counts the run as diverged.
+    nan = es.run_score({"eval/episodic_return": (np.arange(1), np.array([np.nan]))}, None)
+    assert np.isnan(nan[0]) and nan[1] == "eval/episodic_return"
 
 
 # --- event files ------------------------------------------------------------------------
@@ -537,8 +544,10 @@ def test_cli_bad_inputs_are_reported_not_fatal(cli_run):
     assert "no eval/episodic_return or charts/episodic_return" in reasons["untagged"]
     assert "corrupt event file" in reasons["broken"] and "fails its checksum" in reasons["broken"]
     assert "### skipped runs" in stdout and "broken" in stdout
-    # The truncated file is read, with a note; the output folder is not read as runs.
+    # The truncated file is read, with a note, and the run marked unfinished (it is included
+    # here); the output folder is not read as runs.
     assert group(stats, "Custom-v0", "a2c")["n_runs"] == 3
+    assert group(stats, "Custom-v0", "a2c")["n_unfinished"] == 1
     cut = [note for note in stats["notes"] if "cut short" in note]
     assert len(cut) == 2 and any("Custom-v0__killed__0" in note for note in cut)
     # The re-evaluation is skipped by name; the copied run is a warning naming both folders.
@@ -591,7 +600,7 @@ def test_cli_normalised_aggregate(cli_run):
 
 def test_cli_csv_table_and_plots(cli_run):
     rows, stdout, out = cli_run["rows"], cli_run["stdout"], cli_run["out"]
-    assert list(rows[0]) == ["env_id", "algorithm", "seed", "score", "tag", "origin"]
+    assert ",".join(rows[0]) == "env_id,algorithm,seed,score,tag,unfinished,diverged,origin"
     scored = sum(len(s) for s in EVAL_SCORES.values()) + 3 + 1 + 1  # qlearning, truncated, copy
     assert len(rows) == scored
     hopper = [r for r in rows if r["env_id"] == "Hopper-v5"]
@@ -652,6 +661,8 @@ def test_help_reads_well():
     assert "[FOLDER|CSV ...]" in result.stdout and "--random-score ENV=VALUE" in result.stdout
     assert "[[STR" not in result.stdout and "(default: )" not in result.stdout
     assert "never inside a run" in result.stdout  # the --out rule
+    assert "no better than a random one" in result.stdout  # the diverged-run rule
+    assert "--skip-diverged-runs" in result.stdout
 
 
 def test_score_tables_round_trip(cli_run):
@@ -989,7 +1000,9 @@ def test_unfinished_runs_are_left_out_unless_asked_and_marked_when_included(tmp_
     a2c = group(stats, "WindyGrid-v0", "a2c")
     assert a2c["n_runs"] == 3 and a2c["n_unfinished"] == 0
     assert a2c["metrics"]["mean"]["point"] == 51.0
-    assert [s["unfinished"] for s in stats["skipped"]] == [True, True]
+    assert [s["unfinished"] for s in stats["skipped"]] == [
+        "no eval/episodic_return: killed or partial?"
+    ] * 2
     (line,) = [line for line in result.stdout.splitlines() if "unfinished run" in line]
     assert line.startswith("- 2 unfinished runs (no eval/episodic_return: killed or partial?)")
     assert "--include-unfinished-runs" in line and "a2c__3__" in line and "a2c__4__" in line
@@ -1010,17 +1023,14 @@ def test_unfinished_runs_are_left_out_unless_asked_and_marked_when_included(tmp_
         for t in figures["interval_estimates_WindyGrid-v0.png"].axes[0].get_yticklabels()
     ]
     assert labels == ["a2c (2 unfinished)"]
-    # An explicit --tag scores every run that logs it: there is nothing to include.
-    result = cli_in_process(runs, "--tag", "charts/episodic_return", "--include-unfinished-runs")
-    assert_user_error(result, "--include-unfinished-runs goes without --tag")
 
     killed = tmp_path / "killed"
     write_run(killed, "WindyGrid-v0", "a2c", 0, (), [10.0] * 5)
     result = cli_in_process(killed, "--no-plots", "--reps", 10)
     assert_user_error(
         result,
-        "none of the 1 run folders has a score (see stdout); 1 of them unfinished (no "
-        "eval/episodic_return): --include-unfinished-runs scores them from charts/episodic_return",
+        "none of the 1 run folders has a score (see stdout); 1 of them unfinished: "
+        "--include-unfinished-runs scores them, marked",
     )
 
 
@@ -1114,3 +1124,157 @@ def test_outputs_are_written_whole_or_not_at_all(tmp_path):
     assert path.read_text() == "earlier, whole" and os.listdir(tmp_path) == ["stats.json"]
     es.write_whole(path, lambda partial: partial.write_text("new"))
     assert path.read_text() == "new" and os.listdir(tmp_path) == ["stats.json"]
+
+
+# --- diverged runs, and event files cut short ---------------------------------------------
+
+WINDY_RANDOM = es.BUILTIN_REFERENCES["WindyGrid-v0"][0]  # -94.58
+
+
+def test_a_diverged_run_is_a_failure_at_the_random_score(tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    for seed, score in enumerate([60.0, 70.0, 75.0, 80.0]):
+        write_run(runs, "WindyGrid-v0", "a2c", seed, [score], [10.0] * 6, success=1.0)
+    # Its training returns turned NaN: charts/diverged, and no evaluation.
+    diverged = write_run(
+        runs, "WindyGrid-v0", "a2c", 4, (), [10.0] * 3 + [float("nan")] * 3, diverged_at=40
+    )
+    result = cli_in_process(runs, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    # By hand: sorted -94.58, 60, 70, 75, 80; the IQM is the mean of the middle three.
+    assert a2c["n_runs"] == 5 and a2c["n_diverged"] == 1 and a2c["n_unfinished"] == 0
+    assert a2c["metrics"]["iqm"]["point"] == pytest.approx((60 + 70 + 75) / 3)
+    assert a2c["metrics"]["mean"]["point"] == pytest.approx((285 + WINDY_RANDOM) / 5)
+    assert a2c["success_rate"] == pytest.approx(0.8)  # the diverged run failed
+    (aggregate,) = stats["aggregate"]
+    assert aggregate["n_diverged"] == 1
+    normalised = es.normalise(np.array([60.0, 70.0, 75.0]), es.BUILTIN_REFERENCES["WindyGrid-v0"])
+    assert aggregate["metrics"]["iqm"]["point"] == pytest.approx(normalised.mean())
+    assert result.stdout.count("| a2c | 5 (1 diverged) |") == 2  # the task's table, the aggregate
+    assert not stats["skipped"]
+    with open(runs / "_stats" / "scores.csv") as file:
+        rows = {row["origin"]: row for row in csv.DictReader(file)}
+    row = rows[str(diverged)]
+    assert float(row["score"]) == WINDY_RANDOM and row["tag"] == "charts/diverged"
+    assert row["diverged"] == "1" and [r["diverged"] for r in rows.values()].count("0") == 4
+    read_back = es.read_score_table(runs / "_stats" / "scores.csv", None, None)
+    assert sum(run.diverged for run in read_back) == 1  # the mark survives a round trip
+
+    # Its curve keeps the finite returns, and the IQM band over the seeds stays a number.
+    found = es.find_runs([str(runs)], runs / "_stats")
+    scored, _, _ = es.collect_runs(found)
+    (failed,) = [run for run in scored if run.diverged]
+    assert failed.curve[0].tolist() == [10, 20, 30] and failed.curve[1].tolist() == [10.0] * 3
+    ((x, point, low, high),) = es.learning_curves(
+        [run.curve for run in scored], np.random.default_rng(0), fraction=False
+    )[0]
+    assert x[-1] <= 30 and (point == 10.0).all() and (low == 10.0).all() and (high == 10.0).all()
+    stats, _ = es.analyse(scored, es.parse_references([], []), 10, 1)
+    figures = captured_plots(monkeypatch, stats, scored, tmp_path)
+    (label,) = figures["interval_estimates_WindyGrid-v0.png"].axes[0].get_yticklabels()
+    assert label.get_text() == "a2c (1 diverged)"
+
+    # Left out on request: listed under skipped runs, with the reason.
+    result = cli_in_process(runs, "--no-plots", "--reps", 10, "--skip-diverged-runs")
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    assert a2c["n_runs"] == 4 and a2c["n_diverged"] == 0
+    assert a2c["metrics"]["mean"]["point"] == pytest.approx(285 / 4)
+    (skipped,) = stats["skipped"]
+    assert skipped["diverged"] and skipped["run_dir"] == str(diverged)
+    line = f"- {diverged}: diverged at global_step=40 (charts/diverged), left out: "
+    assert line + "--skip-diverged-runs" in result.stdout.split("### skipped runs")[1]
+    assert "| a2c | 4 |" in result.stdout and stats["settings"]["skip_diverged_runs"] is True
+
+
+def test_a_diverged_run_without_a_random_score_is_left_out_and_named(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, score in enumerate([-300.0, -200.0, -250.0, -150.0]):
+        write_run(runs, "Pendulum-v1", "td3", seed, [score])
+    diverged = write_run(runs, "Pendulum-v1", "td3", 4, diverged_at=1200)
+    result = cli_in_process(runs, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    td3 = group(stats, "Pendulum-v1", "td3")
+    assert td3["n_runs"] == 4 and td3["n_diverged"] == 0 and td3["n_diverged_left_out"] == 1
+    assert td3["metrics"]["mean"]["point"] == -225.0
+    assert "| td3 | 4 (+1 diverged, left out: no random score) |" in result.stdout
+    (skipped,) = stats["skipped"]
+    assert skipped["run_dir"] == str(diverged) and skipped["reason"] == (
+        "diverged at global_step=1200 (charts/diverged), left out: Pendulum-v1 has no random "
+        "score to count it at (give --random-score Pendulum-v1=X and --expert-score "
+        "Pendulum-v1=Y)"
+    )
+    (note,) = [note for note in stats["notes"] if note.startswith("Pendulum-v1 has no")]
+    assert note.endswith(
+        "; 1 diverged run left out too (a diverged run counts at the random score)"
+    )
+    # Given a random score, it counts at it.
+    references = ["--random-score", "Pendulum-v1=-1200", "--expert-score", "Pendulum-v1=-150"]
+    result = cli_in_process(runs, "--no-plots", "--reps", 10, *references)
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    td3 = group(stats, "Pendulum-v1", "td3")
+    assert td3["n_runs"] == 5 and td3["n_diverged"] == 1 and td3["n_diverged_left_out"] == 0
+    assert td3["metrics"]["mean"]["point"] == pytest.approx((-900 - 1200) / 5)
+    assert "| td3 | 5 (1 diverged) |" in result.stdout and not stats["skipped"]
+
+
+def test_a_nan_score_without_the_tag_is_a_diverged_run(tmp_path):
+    """Another project's run that logs no charts/diverged: its score from the tag is NaN."""
+    write_run(tmp_path, "CartPole-v1", "ppo", 0, [float("nan"), 200.0])
+    write_run(tmp_path, "Other-v0", "ppo", 0, [float("inf")])
+    found = es.find_runs([str(tmp_path)], tmp_path / "_stats")
+    for tag in (None, "eval/episodic_return"):
+        runs, skipped, _ = es.collect_runs(found, tag)
+        (run,) = runs
+        assert run.diverged and run.score == es.BUILTIN_REFERENCES["CartPole-v1"][0]
+        assert run.tag == "eval/episodic_return" and not run.unfinished
+        (other,) = skipped
+        assert other["diverged"] and other["reason"].startswith(
+            "diverged: its score from eval/episodic_return is inf, left out: Other-v0 has no "
+            "random score"
+        )
+
+
+def test_a_cut_event_file_is_an_unfinished_run(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, score in enumerate([50.0, 60.0, 70.0]):
+        write_run(runs, "WindyGrid-v0", "a2c", seed, [score])
+    write_run(runs, "WindyGrid-v0", "a2c", 3, diverged_at=40)
+    # Killed while it wrote its evaluation: cut inside the 10th episode's record.
+    cut = write_run(runs, "WindyGrid-v0", "a2c", 4, np.arange(1.0, 11.0))
+    path = event_file(cut)
+    last = 16 + len(es.read_event_records(path)[0][-1])  # the charts/SPS record
+    path.write_bytes(path.read_bytes()[: -last - 2])
+    result = cli_in_process(runs, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    assert a2c["n_runs"] == 4 and a2c["n_unfinished"] == 0 and a2c["n_diverged"] == 1
+    (skipped,) = stats["skipped"]
+    assert skipped["unfinished"] == "an event file cut short: killed mid-write?"
+    assert skipped["reason"].startswith(f"unfinished: {path}: last record cut short")
+    assert (
+        "- 1 unfinished run (an event file cut short: killed mid-write?), left out; "
+        f"--include-unfinished-runs scores them from what they logged, marked: {cut}"
+    ) in result.stdout
+    assert any(note.startswith(f"{path}: last record cut short") for note in stats["notes"])
+    # Included: scored from the 9 evaluation episodes before the cut, and marked.
+    result = cli_in_process(runs, "--no-plots", "--reps", 10, "--include-unfinished-runs")
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    a2c = group(stats, "WindyGrid-v0", "a2c")
+    assert a2c["n_runs"] == 5 and a2c["n_unfinished"] == 1 and not stats["skipped"]
+    assert a2c["metrics"]["mean"]["point"] == pytest.approx((180 + WINDY_RANDOM + 5.0) / 5)
+    assert "| a2c | 5 (1 unfinished, 1 diverged) |" in result.stdout
+    with open(runs / "_stats" / "scores.csv") as file:
+        (row,) = [row for row in csv.DictReader(file) if row["origin"] == str(cut)]
+    assert float(row["score"]) == 5.0 and row["unfinished"] == "1"
+    # Whatever the tag.
+    found = es.find_runs([str(runs)], runs / "_stats")
+    _, skipped, _ = es.collect_runs(found, tag="eval/episodic_return")
+    assert [entry["run_dir"] for entry in skipped] == [str(cut)]
+    scored, _, _ = es.collect_runs(found, tag="eval/episodic_return", include_unfinished_runs=True)
+    assert [run.unfinished for run in scored].count(True) == 1
