@@ -130,7 +130,8 @@ def check_args(args: Args) -> None:
         "--policy-lr and --q-lr must be > 0": min(args.policy_lr, args.q_lr) <= 0,
         "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
         "--tau must be in (0, 1]": not 0 < args.tau <= 1,
-        "--alpha must be > 0": args.alpha <= 0,
+        "--alpha must be >= 0 (0: no entropy term)": args.alpha < 0,
+        f"--learning-starts must be >= 0, not {args.learning_starts}": args.learning_starts < 0,
         f"--learning-starts {args.learning_starts} is not below --total-timesteps "
         f"{args.total_timesteps}: the run would never train": (
             args.learning_starts >= (args.total_timesteps or math.inf)
@@ -140,13 +141,16 @@ def check_args(args: Args) -> None:
         "every minibatch would repeat transitions": args.batch_size > args.buffer_size,
         f"--batch-size {args.batch_size} is larger than --learning-starts "
         f"{args.learning_starts}: the first minibatches would repeat transitions": (
-            args.batch_size > args.learning_starts
+            0 <= args.learning_starts < args.batch_size
         ),
         "--hidden-sizes needs at least one layer, each of at least 1 unit": (
             not args.hidden_sizes or min(args.hidden_sizes) < 1
         ),
+        f"--load-model {args.load_model} is a folder: name the agent.pt in it": (
+            args.load_model is not None and os.path.isdir(args.load_model)
+        ),
         f"--load-model: no such file {args.load_model}": (
-            args.load_model is not None and not os.path.isfile(args.load_model)
+            args.load_model is not None and not os.path.exists(args.load_model)
         ),
     }
     if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
@@ -265,6 +269,11 @@ class ReplayBuffer:
         self.terminations = np.zeros(buffer_size, dtype=bool)
         self.position, self.size = 0, 0
 
+    @staticmethod
+    def transition_bytes(obs_space: gym.Space, action_space: gym.Space) -> int:
+        """float32 observations twice, float32 actions and reward, a bool termination."""
+        return 8 * int(np.prod(obs_space.shape)) + 4 * int(np.prod(action_space.shape)) + 5
+
     def add(self, obs, action: np.ndarray, reward: float, next_obs, terminated: bool) -> None:
         i = self.position
         self.obs[i], self.actions[i], self.rewards[i] = obs, action, reward
@@ -346,8 +355,8 @@ def update_target(target_network: nn.Module, network: nn.Module, tau: float) -> 
 def run_episode(env, agent, target_agent, optimizers, log_alpha, buffer, rng, global_step, args):
     """One training episode, cut where the step budget ends: uniform random actions until
     learning starts, then the policy's own samples, into the replay buffer, each step
-    followed by its update. Returns the episode's return, length and the last update's losses
-    (None before learning starts)."""
+    followed by its update. Returns the episode's return, length, the last update's losses
+    (None before learning starts) and whether it ended (False: the step budget cut it)."""
     actor, device = agent["actor"], next(agent.parameters()).device
     last_step = args.total_timesteps or math.inf
     obs, _ = env.reset()  # one env, reset here: no vector-env autoreset step enters the buffer
@@ -369,7 +378,7 @@ def run_episode(env, agent, target_agent, optimizers, log_alpha, buffer, rng, gl
             losses = {**(losses or {}), **update}  # the actor's loss of its last update too
         episode_return, length = episode_return + reward, length + 1
         obs, done = next_obs, terminated or truncated
-    return episode_return, length, losses
+    return episode_return, length, losses, done
 
 
 def sampled_action(actor: Actor, obs, device: torch.device) -> np.ndarray:
@@ -409,8 +418,10 @@ def save_whole(path: str, write, size: int | None = None) -> None:
     except BaseException as error:  # a signal too: what is left of the file goes
         if os.path.exists(partial):
             os.remove(partial)
-        if isinstance(error, OSError):
-            raise write_error(path, error, size) from None
+        # torch's zip writer wraps the OSError of a full disk in a RuntimeError
+        cause = error.__context__ if isinstance(error, RuntimeError) else error
+        if isinstance(cause, OSError):
+            raise write_error(path, cause, size) from None
         raise
 
 
@@ -466,6 +477,13 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(agent["actor"], obs, device)
 
+    if args.load_model is None:  # before the run folder: a buffer past the memory is no run
+        buffer = envs.allocate(
+            lambda: ReplayBuffer(args.buffer_size, obs_space, action_space),
+            args.buffer_size * ReplayBuffer.transition_bytes(obs_space, action_space),
+            f"--buffer-size {args.buffer_size}",
+        )
+
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
     suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
     while True:  # never reuse another run's folder: if this second's is taken, the next one
@@ -505,6 +523,7 @@ if __name__ == "__main__":
         if not args.track:  # W&B writes there too; else it holds only the empty event file
             shutil.rmtree(run_dir)
         raise line from None
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -516,16 +535,23 @@ if __name__ == "__main__":
     scalars = []  # (tag, value, step)
 
     def write_scalars(close=False):
+        # A NaN or infinite loss or return: the run diverged, and stops with what it logged.
+        diverged = next((scalar for scalar in scalars if not math.isfinite(scalar[1])), None)
+        if diverged:
+            scalars.append(("charts/diverged", 1.0, diverged[2]))
         with envs.signals_held():
             try:
                 for scalar in scalars:
                     writer.add_scalar(*scalar)
                 scalars.clear()
                 writer.flush()  # waits for the writer thread: a write that failed there raises
-                if close:
+                if close or diverged:
                     writer.close()
             except OSError as error:
                 raise write_error(event_file, error) from None
+        if diverged:
+            tag, value, step = diverged
+            raise SystemExit(f"error: training diverged at global_step={step}: {tag}={value}")
 
     episode, global_step, train_seconds = 0, 0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -537,8 +563,10 @@ if __name__ == "__main__":
         # step does not move its own target. SAC keeps no target actor.
         target_agent = nn.ModuleDict({"critic": copy.deepcopy(agent["critic"])})
         initial_alpha = 1.0 if args.autotune else args.alpha
-        log_alpha = torch.tensor(
-            math.log(initial_alpha), device=device, requires_grad=args.autotune
+        log_alpha = torch.tensor(  # alpha 0 (no entropy term): exp(-inf) is 0
+            math.log(initial_alpha) if initial_alpha else -math.inf,
+            device=device,
+            requires_grad=args.autotune,
         )
         # fused: one kernel for all parameters rather than one per tensor
         optimizers = {
@@ -547,19 +575,20 @@ if __name__ == "__main__":
         }
         if args.autotune:
             optimizers["alpha"] = torch.optim.Adam([log_alpha], lr=args.q_lr, fused=True)
-        buffer = ReplayBuffer(args.buffer_size, obs_space, action_space)
         recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
         progress, reported_progress, evaluations = 0.0, 0.0, 0
         started = last_print = time.perf_counter()
         while args.load_model is None and progress < 1:
-            episode_return, length, losses = run_episode(
+            episode_return, length, losses, ended = run_episode(
                 env, agent, target_agent, optimizers, log_alpha, buffer, rng, global_step, args
             )
             episode, global_step = episode + 1, global_step + length
-            recent_returns.append(episode_return)
+            if ended:  # an episode the step budget cut short has no return to show
+                recent_returns.append(episode_return)
             if logs_episode(episode):  # each episode at the step at which it ended
-                scalars.append(("charts/episodic_return", episode_return, global_step))
-                scalars.append(("charts/episodic_length", length, global_step))
+                if ended:
+                    scalars.append(("charts/episodic_return", episode_return, global_step))
+                    scalars.append(("charts/episodic_length", length, global_step))
                 if losses is not None:
                     scalars += [(tag, value.item(), global_step) for tag, value in losses.items()]
 
@@ -579,14 +608,22 @@ if __name__ == "__main__":
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
+                    mean_return = np.mean(recent_returns) if recent_returns else math.nan
                     print(
                         f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
-                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"global_step={global_step} mean_return={mean_return:.2f} "
                         f"alpha={log_alpha.exp().item():.3f} "
                         f"SPS={sps}"
                     )
                 write_scalars()
                 started = time.perf_counter()
+
+        if args.load_model is None and global_step <= args.learning_starts:  # episode budget
+            write_scalars(close=True)
+            raise SystemExit(
+                f"error: the run never trained: its {episode} episodes ended at step "
+                f"{global_step}, before --learning-starts {args.learning_starts}"
+            )
 
         # Evaluation: the greedy policy, the squashed mean of the actor's Gaussian.
         evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
