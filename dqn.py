@@ -141,6 +141,7 @@ def check_args(args: Args) -> None:
         "--tau must be in (0, 1]": not 0 < args.tau <= 1,
         "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
         "--exploration-fraction must be in (0, 1]": not 0 < args.exploration_fraction <= 1,
+        f"--learning-starts must be >= 0, not {args.learning_starts}": args.learning_starts < 0,
         f"--learning-starts {args.learning_starts} is not below --total-timesteps "
         f"{args.total_timesteps}: the run would never train": (
             args.learning_starts >= (args.total_timesteps or math.inf)
@@ -150,14 +151,17 @@ def check_args(args: Args) -> None:
         "every minibatch would repeat transitions": args.batch_size > args.buffer_size,
         f"--batch-size {args.batch_size} is larger than --learning-starts "
         f"{args.learning_starts}: the first minibatches would repeat transitions": (
-            args.batch_size > args.learning_starts
+            0 <= args.learning_starts < args.batch_size
         ),
         "--hidden-sizes needs at least one layer, each of at least 1 unit": (
             not args.hidden_sizes or min(args.hidden_sizes) < 1
         ),
         "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
+        f"--load-model {args.load_model} is a folder: name the q_network.pt in it": (
+            args.load_model is not None and os.path.isdir(args.load_model)
+        ),
         f"--load-model: no such file {args.load_model}": (
-            args.load_model is not None and not os.path.isfile(args.load_model)
+            args.load_model is not None and not os.path.exists(args.load_model)
         ),
     }
     if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
@@ -226,6 +230,11 @@ class ReplayBuffer:
         self.terminations = np.zeros(buffer_size, dtype=bool)
         self.position, self.size = 0, 0
 
+    @staticmethod
+    def transition_bytes(obs_space: gym.Space) -> int:
+        """Two observations of the space's dtype, an int64 action, a float32 reward, a bool."""
+        return 2 * obs_space.dtype.itemsize * int(np.prod(obs_space.shape)) + 13
+
     def add(self, obs, action: int, reward: float, next_obs, terminated: bool) -> None:
         i = self.position
         self.obs[i], self.actions[i], self.rewards[i] = obs, action, reward
@@ -289,8 +298,9 @@ def run_episode(
     env: gym.Env, q_network, target_network, optimizer, buffer, rng, episode, global_step, args
 ):
     """One training episode, cut where the step budget ends: epsilon-greedy steps into the
-    replay buffer, each followed by the updates due. Returns the episode's return, length and
-    the last update's TD loss and mean Q(s, a) (None before learning starts)."""
+    replay buffer, each followed by the updates due. Returns the episode's return, length, the
+    last update's TD loss and mean Q(s, a) (None before learning starts) and whether it ended
+    (False: the step budget cut it)."""
     num_actions, device = env.action_space.n, next(q_network.parameters()).device
     last_step = args.total_timesteps or math.inf
     obs, _ = env.reset()  # one env, reset here: no vector-env autoreset step enters the buffer
@@ -316,7 +326,7 @@ def run_episode(
                 update_target(target_network, q_network, args.tau)
         episode_return, length = episode_return + reward, length + 1
         obs, done = next_obs, terminated or truncated
-    return episode_return, length, losses
+    return episode_return, length, losses, done
 
 
 def greedy_action(q_network: QNetwork, obs, device: torch.device) -> int:
@@ -363,8 +373,10 @@ def save_whole(path: str, write, size: int | None = None) -> None:
     except BaseException as error:  # a signal too: what is left of the file goes
         if os.path.exists(partial):
             os.remove(partial)
-        if isinstance(error, OSError):
-            raise write_error(path, error, size) from None
+        # torch's zip writer wraps the OSError of a full disk in a RuntimeError
+        cause = error.__context__ if isinstance(error, RuntimeError) else error
+        if isinstance(cause, OSError):
+            raise write_error(path, cause, size) from None
         raise
 
 
@@ -414,6 +426,12 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(q_network, obs, device)
 
+    buffer = envs.allocate(  # before the run folder: a buffer past the memory is no run
+        lambda: ReplayBuffer(args.buffer_size, obs_space),
+        args.buffer_size * ReplayBuffer.transition_bytes(obs_space),
+        f"--buffer-size {args.buffer_size}",
+    )
+
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
     suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
     while True:  # never reuse another run's folder: if this second's is taken, the next one
@@ -453,6 +471,7 @@ if __name__ == "__main__":
         if not args.track:  # W&B writes there too; else it holds only the empty event file
             shutil.rmtree(run_dir)
         raise line from None
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -464,16 +483,23 @@ if __name__ == "__main__":
     scalars = []  # (tag, value, step)
 
     def write_scalars(close=False):
+        # A NaN or infinite loss or return: the run diverged, and stops with what it logged.
+        diverged = next((scalar for scalar in scalars if not math.isfinite(scalar[1])), None)
+        if diverged:
+            scalars.append(("charts/diverged", 1.0, diverged[2]))
         with envs.signals_held():
             try:
                 for scalar in scalars:
                     writer.add_scalar(*scalar)
                 scalars.clear()
                 writer.flush()  # waits for the writer thread: a write that failed there raises
-                if close:
+                if close or diverged:
                     writer.close()
             except OSError as error:
                 raise write_error(event_file, error) from None
+        if diverged:
+            tag, value, step = diverged
+            raise SystemExit(f"error: training diverged at global_step={step}: {tag}={value}")
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -487,29 +513,30 @@ if __name__ == "__main__":
         target_network.load_state_dict(q_network.state_dict())
         # fused: one kernel for all parameters rather than one per tensor
         optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
-        buffer = ReplayBuffer(args.buffer_size, obs_space)
         recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
         progress, reported_progress, evaluations = 0.0, 0.0, 0
         started = last_print = time.perf_counter()
         while args.load_model is None and progress < 1:
-            episode_return, length, losses = run_episode(
+            episode_return, length, losses, ended = run_episode(
                 env, q_network, target_network, optimizer, buffer, rng, episode, global_step, args
             )
             # for the logs: the epsilon of the episode's last step (it decays at every step)
             epsilon = epsilon_at(budget_spent(episode, global_step + length, args), args)
             episode, global_step = episode + 1, global_step + length
-            recent_returns.append(episode_return)
-            if ruler:  # what the episodes so far fell short of the optimum
+            if ended:  # an episode the step budget cut short has no return to show
+                recent_returns.append(episode_return)
+            if ruler and ended:  # what the episodes so far fell short of the optimum
                 regret += ruler.optimum - episode_return
             if logs_episode(episode):  # each episode at the step at which it ended
-                scalars.append(("charts/episodic_return", episode_return, global_step))
-                scalars.append(("charts/episodic_length", length, global_step))
+                if ended:
+                    scalars.append(("charts/episodic_return", episode_return, global_step))
+                    scalars.append(("charts/episodic_length", length, global_step))
+                if ruler and ended:
+                    scalars.append(("charts/regret", regret, global_step))
                 scalars.append(("charts/epsilon", epsilon, global_step))
                 if losses is not None:
                     scalars.append(("losses/td_loss", losses[0].item(), global_step))
                     scalars.append(("losses/q_values", losses[1].item(), global_step))
-                if ruler:
-                    scalars.append(("charts/regret", regret, global_step))
 
             progress = budget_spent(episode, global_step, args)
             report = math.floor(10 * progress) > math.floor(10 * reported_progress) or progress >= 1
@@ -532,13 +559,21 @@ if __name__ == "__main__":
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
+                    mean_return = np.mean(recent_returns) if recent_returns else math.nan
                     print(
                         f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
-                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"global_step={global_step} mean_return={mean_return:.2f} "
                         f"epsilon={epsilon:.3f} SPS={sps}"
                     )
                 write_scalars()
                 started = time.perf_counter()
+
+        if args.load_model is None and global_step <= args.learning_starts:  # episode budget
+            write_scalars(close=True)
+            raise SystemExit(
+                f"error: the run never trained: its {episode} episodes ended at step "
+                f"{global_step}, before --learning-starts {args.learning_starts}"
+            )
 
         # Evaluation: the greedy policy, exactly where the env has a model (in milliseconds,
         # so it comes first), then sampled.

@@ -443,12 +443,11 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(agent["actor"], obs, device)
 
-    if args.load_model is None:  # before the run folder: a buffer past the memory is no run
-        buffer = envs.allocate(
-            lambda: ReplayBuffer(args.buffer_size, obs_space, action_space),
-            args.buffer_size * ReplayBuffer.transition_bytes(obs_space, action_space),
-            f"--buffer-size {args.buffer_size}",
-        )
+    buffer = envs.allocate(  # before the run folder: a buffer past the memory is no run
+        lambda: ReplayBuffer(args.buffer_size, obs_space, action_space),
+        args.buffer_size * ReplayBuffer.transition_bytes(obs_space, action_space),
+        f"--buffer-size {args.buffer_size}",
+    )
 
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
     suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())

@@ -176,7 +176,8 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     assert epsilons[-1] == pytest.approx(0.05)  # the schedule ends at half the budget
     # the last update's loss of each episode, once learning has started (step 402, train every 2)
     loss_steps = [step for step, _ in scalars["losses/td_loss"]]
-    assert loss_steps == [step for step in steps if step >= 402]
+    cut = [2000] if steps[-1] < 2000 else []  # the budget's cut episode: no return, its losses
+    assert loss_steps == [step for step in steps if step >= 402] + cut
     assert [step for step, _ in scalars["losses/q_values"]] == loss_steps
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 20 and np.mean(evals) == pytest.approx(summary["eval_mean_return"], 1e-4)
@@ -187,7 +188,7 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     # the noise-free learning curve: at the first episode end at or past each tenth
     curve = scalars["charts/expected_return"]
     curve_steps = [step for step, _ in curve]
-    assert curve_steps[-1] == 2000 and set(curve_steps) <= set(steps)
+    assert curve_steps[-1] == 2000 and set(curve_steps) <= {*steps, 2000}
     assert all(any(m <= step < m + 200 for step in curve_steps) for m in range(200, 2001, 200))
     assert curve[-1][1] == pytest.approx(summary["eval_expected_return"], abs=1e-4)
     regret = scalars["charts/regret"]
