@@ -106,8 +106,11 @@ def check_args(args: Args) -> None:
         "--gamma must be in [0, 1]": not 0 <= args.gamma <= 1,
         "need 0 <= --end-e <= --start-e <= 1": not 0 <= args.end_e <= args.start_e <= 1,
         "--exploration-decay must be >= 0": args.exploration_decay < 0,
+        f"--load-model {args.load_model} is a folder: name the q_table.npy in it": (
+            args.load_model is not None and os.path.isdir(args.load_model)
+        ),
         f"--load-model: no such file {args.load_model}": (
-            args.load_model is not None and not os.path.isfile(args.load_model)
+            args.load_model is not None and not os.path.exists(args.load_model)
         ),
     }
     if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
@@ -177,8 +180,8 @@ def q_learning_update(q_table, obs, action, reward, next_obs, terminated, learni
 def run_episode(env: gym.Env, q_table, epsilon: float, global_step: int, abs_td_errors, args):
     """One training episode, cut where the step budget ends: epsilon-greedy steps, each
     followed by its update. Appends each step's |TD error| to `abs_td_errors`; returns the
-    episode's return, length and mean |TD error|. (A function: CPython reads locals faster
-    than the main block's globals.)"""
+    episode's return, length, mean |TD error| and whether it ended (False: the budget cut
+    it). (A function: CPython reads locals faster than the main block's globals.)"""
     num_actions, learning_rate, gamma = len(q_table[0]), args.learning_rate, args.gamma
     max_steps = (args.total_timesteps or sys.maxsize) - global_step  # an int: a faster compare
     obs, _ = env.reset()
@@ -198,7 +201,7 @@ def run_episode(env: gym.Env, q_table, epsilon: float, global_step: int, abs_td_
         total_abs_td += abs_td_error
         episode_return, length = episode_return + reward, length + 1
         obs, done = next_obs, terminated or truncated
-    return episode_return, length, total_abs_td / length
+    return episode_return, length, total_abs_td / length, done
 
 
 def greedy_action(q_table: np.ndarray, obs) -> int:
@@ -239,8 +242,10 @@ def save_whole(path: str, write, size: int | None = None) -> None:
     except BaseException as error:  # a signal too: what is left of the file goes
         if os.path.exists(partial):
             os.remove(partial)
-        if isinstance(error, OSError):
-            raise write_error(path, error, size) from None
+        # torch's zip writer wraps the OSError of a full disk in a RuntimeError
+        cause = error.__context__ if isinstance(error, RuntimeError) else error
+        if isinstance(cause, OSError):
+            raise write_error(path, cause, size) from None
         raise
 
 
@@ -308,6 +313,7 @@ if __name__ == "__main__":
         if not args.track:  # W&B writes there too; else it holds only the empty event file
             shutil.rmtree(run_dir)
         raise line from None
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -319,16 +325,23 @@ if __name__ == "__main__":
     scalars = []  # (tag, value, step)
 
     def write_scalars(close=False):
+        # A NaN or infinite loss or return: the run diverged, and stops with what it logged.
+        diverged = next((scalar for scalar in scalars if not math.isfinite(scalar[1])), None)
+        if diverged:
+            scalars.append(("charts/diverged", 1.0, diverged[2]))
         with envs.signals_held():
             try:
                 for scalar in scalars:
                     writer.add_scalar(*scalar)
                 scalars.clear()
                 writer.flush()  # waits for the writer thread: a write that failed there raises
-                if close:
+                if close or diverged:
                     writer.close()
             except OSError as error:
                 raise write_error(event_file, error) from None
+        if diverged:
+            tag, value, step = diverged
+            raise SystemExit(f"error: training diverged at global_step={step}: {tag}={value}")
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -343,20 +356,22 @@ if __name__ == "__main__":
         started = last_print = time.perf_counter()
         while args.load_model is None and progress < 1:
             epsilon = epsilon_at(progress, args)
-            episode_return, length, mean_abs_td = run_episode(
+            episode_return, length, mean_abs_td, ended = run_episode(
                 env, q_table, epsilon, global_step, abs_td_errors, args
             )
             episode, global_step = episode + 1, global_step + length
-            recent_returns.append(episode_return)
-            if ruler:  # what the episodes so far fell short of the optimum
+            if ended:  # an episode the step budget cut short has no return to show
+                recent_returns.append(episode_return)
+            if ruler and ended:  # what the episodes so far fell short of the optimum
                 regret += ruler.optimum - episode_return
             if logs_episode(episode):  # each episode at the step at which it ended
-                scalars.append(("charts/episodic_return", episode_return, global_step))
-                scalars.append(("charts/episodic_length", length, global_step))
+                if ended:
+                    scalars.append(("charts/episodic_return", episode_return, global_step))
+                    scalars.append(("charts/episodic_length", length, global_step))
+                if ruler and ended:
+                    scalars.append(("charts/regret", regret, global_step))
                 scalars.append(("charts/epsilon", epsilon, global_step))
                 scalars.append(("losses/td_error", mean_abs_td, global_step))
-                if ruler:
-                    scalars.append(("charts/regret", regret, global_step))
             if len(first_abs_td) < 2000:
                 first_abs_td += list(abs_td_errors)[-length:][: 2000 - len(first_abs_td)]
 
@@ -381,9 +396,10 @@ if __name__ == "__main__":
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
+                    mean_return = np.mean(recent_returns) if recent_returns else math.nan
                     print(
                         f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
-                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f} "
+                        f"global_step={global_step} mean_return={mean_return:.2f} "
                         f"epsilon={epsilon:.3f} SPS={sps}"
                     )
                 write_scalars()
