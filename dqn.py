@@ -426,6 +426,16 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(q_network, obs, device)
 
+    def q_value(obs, actions):  # the critic's ruler: its value of the greedy policy's actions
+        with torch.inference_mode():
+            obs, actions = (torch.as_tensor(x, device=device) for x in (obs, actions))
+            return q_network(obs).gather(1, actions[:, None])[:, 0].cpu().numpy()
+
+    def judge_critic(evaluation):  # the critic's ruler: (its estimate, the true value) or None
+        if ruler:  # exact, from the model: no sampling
+            return ruler.judge_critic(q_table_of(q_network, obs_space.n, device), args.gamma)
+        return (evaluation["q_estimate"], evaluation["q_true"]) if evaluation["q_steps"] else None
+
     buffer = envs.allocate(  # before the run folder: a buffer past the memory is no run
         lambda: ReplayBuffer(args.buffer_size, obs_space),
         args.buffer_size * ReplayBuffer.transition_bytes(obs_space),
@@ -553,9 +563,13 @@ if __name__ == "__main__":
                 if evaluate_now:
                     evaluations = global_step // args.eval_interval
                     greedy = envs.evaluate(
-                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
-                    )
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000, q_value,
+                        args.gamma,
+                    )  # fmt: skip
                     scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    if critic := judge_critic(greedy):  # its estimate beside what it predicts
+                        scalars.append(("charts/q_estimate", critic[0], global_step))
+                        scalars.append(("charts/q_true", critic[1], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
@@ -587,7 +601,9 @@ if __name__ == "__main__":
                 f"exact expected return over {ruler.horizon} steps: greedy policy "
                 f"{expected_return:.3f}, optimum {ruler.optimum:.3f}"
             )
-        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        evaluation = envs.evaluate(
+            eval_env, act, args.eval_episodes, args.seed + 10_000, q_value, args.gamma
+        )
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
         summary = {"eval_mean_return": evaluation["mean_return"]}
@@ -596,10 +612,16 @@ if __name__ == "__main__":
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
         if ruler:
             summary["eval_expected_return"] = expected_return
+        critic = ""
+        if judged := judge_critic(evaluation):
+            scalars.append(("eval/q_estimate", judged[0], global_step))
+            scalars.append(("eval/q_true", judged[1], global_step))
+            steps = "exact, at the start" if ruler else f"over {evaluation['q_steps']} steps"
+            critic = f"; the critic's Q {judged[0]:.2f} against a true {judged[1]:.2f} ({steps})"
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
-            f"mean length {evaluation['mean_length']:.1f}"
+            f"mean length {evaluation['mean_length']:.1f}{critic}"
         )
         write_scalars()
 

@@ -44,6 +44,9 @@ ARROWS = "^v<>"
 # An evaluation, like training, prints its progress at least this often: a greedy policy that
 # walks into a wall for a 10^8-step episode cap is not silent for hours.
 PROGRESS_SECONDS = 30.0
+# The critic's ruler: where a time limit cut an episode, a step's discounted return-to-go is
+# its true value only if the tail it never saw weighs less than this (gamma^(steps left)).
+UNSEEN_TAIL = 0.01
 
 
 class WindyGrid(gym.Env):
@@ -379,6 +382,43 @@ class ExactRuler:
             increment = new_increment
         return float(self.start @ values)
 
+    def discounted_q_values(self, actions: np.ndarray, gamma: float) -> np.ndarray | None:
+        """Q^pi(s, a) of the greedy policy `actions` (a (states,) vector), discounted by
+        `gamma` with no time limit, as a critic that bootstraps through time-limit cuts learns
+        it: V solves V = r_pi + gamma P_pi V. None where the sum has no end (gamma 1 and a
+        policy that can loop forever)."""
+        states = np.arange(len(actions))
+        r_pi, p_pi = self.expected_reward[states, actions], self.continuation[states, actions]
+        if np.abs(np.linalg.eigvals(gamma * p_pi)).max() > 1 - 1e-9:  # the sum never ends
+            return None
+        values = np.linalg.solve(np.eye(len(states)) - gamma * p_pi, r_pi)
+        return self.expected_reward + gamma * self.continuation @ values
+
+    def judge_critic(self, q_table: np.ndarray, gamma: float) -> tuple[float, float] | None:
+        """The critic's ruler with no sampling: a critic's Q(s, pi(s)) at the start, pi its
+        greedy policy, beside the exact discounted Q^pi(s, pi(s)) there (None where it has
+        none: see discounted_q_values)."""
+        greedy = q_table.argmax(axis=1)
+        if (exact := self.discounted_q_values(greedy, gamma)) is None:
+            return None
+        states = np.arange(len(greedy))
+        return float(self.start @ q_table[states, greedy]), float(
+            self.start @ exact[states, greedy]
+        )
+
+
+def true_values(rewards: np.ndarray, terminated: bool, gamma: float) -> np.ndarray:
+    """Each step's discounted return-to-go within its episode, where that is its true value:
+    every step of an episode that terminated; where a time limit cut it, the steps whose unseen
+    tail weighs gamma^(steps left) < UNSEEN_TAIL (with gamma 0.99, those 459 or more steps
+    before the cut). NaN at the others: nothing the episode saw tells their value."""
+    values, future = np.empty(len(rewards)), 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        future = values[t] = rewards[t] + gamma * future
+    if not terminated:
+        values[gamma ** np.arange(len(rewards), 0, -1) >= UNSEEN_TAIL] = np.nan
+    return values
+
 
 def exact_ruler(env: gym.Env) -> ExactRuler | None:
     """The env's `ExactRuler`, or None where it exposes no model (or no Discrete states)."""
@@ -387,23 +427,37 @@ def exact_ruler(env: gym.Env) -> ExactRuler | None:
     return None
 
 
-def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
+def evaluate(env: gym.Env, act, episodes: int, seed: int, q_value=None, gamma=1.0) -> dict:
     """Run `act(obs) -> action` for `episodes` episodes from `reset(seed=seed)`; return the
     mean and std of the returns, the mean length, the success rate (None where the env reports
     no `is_success`) and `returns`, the first 10,000 returns, to log. Running sums, not lists
-    of every episode: memory stays flat however many episodes."""
+    of every episode: memory stays flat however many episodes.
+
+    With `q_value(observations, actions) -> estimates`, a critic's Q of the acting policy,
+    also its ruler: `q_estimate` and `q_true`, the critic's mean estimate and the mean
+    `true_values` over the steps whose true value the episodes tell, `q_steps` of them (None
+    for both where there is no such step)."""
     total, total_sq, total_length, successes, reports_success = 0.0, 0.0, 0, 0, True
-    returns, last_print = [], time.perf_counter()
+    returns, last_print, q_sums, q_steps = [], time.perf_counter(), np.zeros(2), 0
     for episode in range(episodes):
         obs, info = env.reset(seed=seed if episode == 0 else None)
-        episode_return, done = 0.0, False
+        episode_return, done, steps = 0.0, False, []  # steps: (obs, action, reward) to judge
         while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
-            episode_return, total_length = episode_return + float(reward), total_length + 1
-            done = terminated or truncated
+            action = act(obs)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            if q_value is not None:
+                steps.append((obs, action, float(reward)))
+            obs, episode_return = next_obs, episode_return + float(reward)
+            total_length, done = total_length + 1, terminated or truncated
             if time.perf_counter() - last_print >= PROGRESS_SECONDS:
                 print_eval_progress(episode, episodes, total_length, total)
                 last_print = time.perf_counter()
+        if steps:
+            visited, actions, rewards = (np.array(column) for column in zip(*steps, strict=True))
+            values = true_values(rewards, terminated, gamma)
+            if (known := ~np.isnan(values)).any():
+                q_sums += q_value(visited[known], actions[known]).sum(), values[known].sum()
+                q_steps += int(known.sum())
         total, total_sq = total + episode_return, total_sq + episode_return**2
         reports_success = reports_success and "is_success" in info
         successes += bool(info.get("is_success"))
@@ -416,6 +470,9 @@ def evaluate(env: gym.Env, act, episodes: int, seed: int) -> dict:
         "mean_length": total_length / episodes,
         "success_rate": successes / episodes if reports_success else None,
         "returns": np.array(returns),
+        "q_estimate": q_sums[0] / q_steps if q_steps else None,
+        "q_true": q_sums[1] / q_steps if q_steps else None,
+        "q_steps": q_steps,
     }
 
 

@@ -477,6 +477,11 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(agent["actor"], obs, device)
 
+    def q_value(obs, actions):  # the critic's ruler: its value of the greedy policy's actions
+        with torch.inference_mode():
+            obs, actions = (torch.as_tensor(x, device=device) for x in (obs, actions))
+            return agent["critic"](obs, actions).min(dim=0).values.cpu().numpy()
+
     buffer = envs.allocate(  # before the run folder: a buffer past the memory is no run
         lambda: ReplayBuffer(args.buffer_size, obs_space, action_space),
         args.buffer_size * ReplayBuffer.transition_bytes(obs_space, action_space),
@@ -601,9 +606,13 @@ if __name__ == "__main__":
                 if evaluate_now:
                     evaluations = global_step // args.eval_interval
                     greedy = envs.evaluate(
-                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
-                    )
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000, q_value,
+                        args.gamma,
+                    )  # fmt: skip
                     scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    if greedy["q_steps"]:  # the critic's estimate beside the return it predicts
+                        scalars.append(("charts/q_estimate", greedy["q_estimate"], global_step))
+                        scalars.append(("charts/q_true", greedy["q_true"], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
@@ -625,17 +634,27 @@ if __name__ == "__main__":
             )
 
         # Evaluation: the greedy policy, the squashed mean of the actor's Gaussian.
-        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        evaluation = envs.evaluate(
+            eval_env, act, args.eval_episodes, args.seed + 10_000, q_value, args.gamma
+        )
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
         summary = {"eval_mean_return": evaluation["mean_return"]}
         if evaluation["success_rate"] is not None:
             summary["eval_success_rate"] = evaluation["success_rate"]
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        critic = ""
+        if evaluation["q_steps"]:
+            scalars.append(("eval/q_estimate", evaluation["q_estimate"], global_step))
+            scalars.append(("eval/q_true", evaluation["q_true"], global_step))
+            critic = (
+                f"; the critic's Q {evaluation['q_estimate']:.2f} against a true "
+                f"{evaluation['q_true']:.2f} over {evaluation['q_steps']} steps"
+            )
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
-            f"mean length {evaluation['mean_length']:.1f}"
+            f"mean length {evaluation['mean_length']:.1f}{critic}"
         )
         write_scalars()
 

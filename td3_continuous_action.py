@@ -83,6 +83,8 @@ class Args:
     """critic updates per update of the actor and of the target networks (delayed updates)"""
     noise_clip: float = 0.5
     """the target action's noise is clipped to +-noise_clip (before scaling to the bounds)"""
+    clipped_double_q: bool = True
+    """if toggled, the target takes the smaller twin's value; off: the first's, DDPG's one critic"""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """units in each hidden layer of the actor and of each critic"""
     max_episode_steps: Annotated[
@@ -294,7 +296,8 @@ def td3_update(agent, target_agent, optimizers: dict, batch: dict, step: int, ar
     with torch.no_grad():  # the target is a regression label: no gradient flows into it
         next_actions = smoothed_target_actions(target_agent["actor"], batch["next_obs"], args)
         # clipped double Q-learning: the smaller critic's value, against overestimation
-        next_values = target_agent["critic"](batch["next_obs"], next_actions).min(dim=0).values
+        critics = 2 if args.clipped_double_q else 1  # 1: DDPG's one critic
+        next_values = target_agent["critic"](batch["next_obs"], next_actions, critics).min(0).values
         targets = td_target(batch["rewards"], next_values, batch["terminations"], args.gamma)
     q_values = agent["critic"](batch["obs"], batch["actions"])
     qf_losses = ((q_values - targets) ** 2).mean(dim=1)  # each critic's own MSE
@@ -305,15 +308,16 @@ def td3_update(agent, target_agent, optimizers: dict, batch: dict, step: int, ar
     losses = {"losses/qf1_values": q_means[0], "losses/qf2_values": q_means[1]}
     losses |= {"losses/qf1_loss": qf_losses[0], "losses/qf2_loss": qf_losses[1]}
     losses["losses/qf_loss"] = qf_losses.mean()
-    if step % args.policy_frequency == 0:  # delayed: the actor climbs a critic that has settled
-        agent["critic"].requires_grad_(False)  # the actor's loss moves the actor alone
-        actor_loss = -agent["critic"](batch["obs"], agent["actor"](batch["obs"]), 1).mean()
-        optimizers["actor"].zero_grad()
-        actor_loss.backward()
-        optimizers["actor"].step()
-        agent["critic"].requires_grad_(True)
-        losses["losses/actor_loss"] = actor_loss.detach()
-        update_target(target_agent, agent, args.tau)
+    if step % args.policy_frequency:  # delayed: the actor climbs a critic that has settled
+        return losses
+    agent["critic"].requires_grad_(False)  # the actor's loss moves the actor alone
+    actor_loss = -agent["critic"](batch["obs"], agent["actor"](batch["obs"]), 1).mean()
+    optimizers["actor"].zero_grad()
+    actor_loss.backward()
+    optimizers["actor"].step()
+    agent["critic"].requires_grad_(True)
+    losses["losses/actor_loss"] = actor_loss.detach()
+    update_target(target_agent, agent, args.tau)
     return losses
 
 
@@ -443,6 +447,11 @@ if __name__ == "__main__":
     def act(obs):  # the greedy policy, for the evaluations and the videos
         return greedy_action(agent["actor"], obs, device)
 
+    def q_value(obs, actions):  # the critic's ruler: its value of the greedy policy's actions
+        with torch.inference_mode():
+            obs, actions = (torch.as_tensor(x, device=device) for x in (obs, actions))
+            return agent["critic"](obs, actions).min(dim=0).values.cpu().numpy()
+
     buffer = envs.allocate(  # before the run folder: a buffer past the memory is no run
         lambda: ReplayBuffer(args.buffer_size, obs_space, action_space),
         args.buffer_size * ReplayBuffer.transition_bytes(obs_space, action_space),
@@ -524,8 +533,8 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         # Training: the loop over episodes; each step's update is in run_episode.
-        # The target networks: lagging copies of the actor and the critics that the TD targets
-        # are read from, so a gradient step does not move its own target.
+        # The target networks: lagging copies of the networks that the TD targets are read
+        # from, so a gradient step does not move its own target.
         target_agent = copy.deepcopy(agent)
         # fused: one kernel for all parameters rather than one per tensor
         optimizers = {
@@ -559,9 +568,13 @@ if __name__ == "__main__":
                 if evaluate_now:
                     evaluations = global_step // args.eval_interval
                     greedy = envs.evaluate(
-                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000
-                    )
+                        eval_env, act, args.interval_eval_episodes, args.seed + 10_000, q_value,
+                        args.gamma,
+                    )  # fmt: skip
                     scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
+                    if greedy["q_steps"]:  # the critic's estimate beside the return it predicts
+                        scalars.append(("charts/q_estimate", greedy["q_estimate"], global_step))
+                        scalars.append(("charts/q_true", greedy["q_true"], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
@@ -587,17 +600,27 @@ if __name__ == "__main__":
             )
 
         # Evaluation: the greedy policy, the actor's action without noise.
-        evaluation = envs.evaluate(eval_env, act, args.eval_episodes, args.seed + 10_000)
+        evaluation = envs.evaluate(
+            eval_env, act, args.eval_episodes, args.seed + 10_000, q_value, args.gamma
+        )
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
         summary = {"eval_mean_return": evaluation["mean_return"]}
         if evaluation["success_rate"] is not None:
             summary["eval_success_rate"] = evaluation["success_rate"]
             scalars.append(("eval/success_rate", summary["eval_success_rate"], global_step))
+        critic = ""
+        if evaluation["q_steps"]:
+            scalars.append(("eval/q_estimate", evaluation["q_estimate"], global_step))
+            scalars.append(("eval/q_true", evaluation["q_true"], global_step))
+            critic = (
+                f"; the critic's Q {evaluation['q_estimate']:.2f} against a true "
+                f"{evaluation['q_true']:.2f} over {evaluation['q_steps']} steps"
+            )
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
             f"{evaluation['mean_return']:.3f} (std {evaluation['std_return']:.3f}), "
-            f"mean length {evaluation['mean_length']:.1f}"
+            f"mean length {evaluation['mean_length']:.1f}{critic}"
         )
         write_scalars()
 

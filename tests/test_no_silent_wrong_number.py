@@ -16,8 +16,10 @@ from scripttools import assert_user_error, read_scalars, run_in_process
 import envs
 
 TABULAR = ["qlearning_tabular", "dqn", "reinforce", "a2c", "ppo"]  # WindyGrid by default
-CONTINUOUS = ["ppo_continuous_action", "td3_continuous_action", "sac_continuous_action"]
-OFF_POLICY = ["dqn", "td3_continuous_action", "sac_continuous_action"]  # --learning-starts
+CONTINUOUS = ["ppo_continuous_action", "ddpg_continuous_action", "td3_continuous_action",
+              "sac_continuous_action"]  # fmt: skip
+OFF_POLICY = ["dqn", "ddpg_continuous_action", "td3_continuous_action",
+              "sac_continuous_action"]  # --learning-starts  # fmt: skip
 PENDULUM_OFF_POLICY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400",
                        "--learning-starts", "100", "--batch-size", "16", "--buffer-size", "1000",
                        "--hidden-sizes", "8", "8"]  # fmt: skip
@@ -35,6 +37,7 @@ TINY = {
         "--num-steps",
         "400",
     ],  # fmt: skip
+    "ddpg_continuous_action": PENDULUM_OFF_POLICY,
     "td3_continuous_action": PENDULUM_OFF_POLICY,
     "sac_continuous_action": PENDULUM_OFF_POLICY,
 }
@@ -104,6 +107,7 @@ def test_a_run_fed_nan_stops_with_one_line_keeps_its_logs_and_is_marked(name, tm
 @pytest.mark.parametrize(
     "name, flags",
     [
+        ("ddpg_continuous_action", ["--learning-rate", "1e10"]),
         ("td3_continuous_action", ["--learning-rate", "1e10"]),
         ("sac_continuous_action", ["--alpha", "1e30", "--no-autotune"]),
     ],

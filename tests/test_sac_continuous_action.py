@@ -201,9 +201,7 @@ def test_bad_input_is_one_clear_line(tmp_path):
 
 def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
     flags = [*TINY, "--total-timesteps", "3000", "--runs-dir", str(tmp_path)]  # a line at 300
-    result = interrupt_script(
-        "sac_continuous_action.py", *flags, sig=signal.SIGTERM, wait_for="["
-    )
+    result = interrupt_script("sac_continuous_action.py", *flags, sig=signal.SIGTERM, wait_for="[")
     assert result.returncode == 130, result.stderr
     assert "interrupted at global_step=" in result.stderr and "Traceback" not in result.stderr
     (run_dir,) = tmp_path.iterdir()
