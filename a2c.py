@@ -125,8 +125,11 @@ def check_args(args: Args) -> None:
         "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
         "--value-coef must be >= 0": args.value_coef < 0,
         "--entropy-coef must be >= 0": args.entropy_coef < 0,
+        f"--load-model {args.load_model} is a folder: name the agent.pt in it": (
+            args.load_model is not None and os.path.isdir(args.load_model)
+        ),
         f"--load-model: no such file {args.load_model}": (
-            args.load_model is not None and not os.path.isfile(args.load_model)
+            args.load_model is not None and not os.path.exists(args.load_model)
         ),
     }
     if all(math.isfinite(v) for v in vars(args).values() if isinstance(v, float)):  # nan passes all
@@ -303,10 +306,11 @@ def compute_loss(agent: Agent, obs, actions, returns, args: Args):
     return loss, losses
 
 
-def evaluate(vector_env, agent, device, episodes: int) -> dict:
+def evaluate(vector_env, agent, device, episodes: int, seed: int) -> dict:
     """The greedy policy's mean and std return, mean length and success rate (None where the env
     reports none) over `episodes` episodes, and `returns`, the first 10,000 returns, to log;
     1,000 episodes at a time with running sums, as envs.evaluate: memory stays flat."""
+    vector_env.reset(seed=seed)  # every evaluation the same episodes, whatever came before
     sums, reports_success = np.zeros(4), True  # of returns, squared returns, lengths, successes
     logged, progress = [], envs.EvalProgress(vector_env, episodes)  # a line at least every 30 s
     for first in range(0, episodes, 1000):
@@ -352,8 +356,10 @@ def save_whole(path: str, write, size: int | None = None) -> None:
     except BaseException as error:  # a signal too: what is left of the file goes
         if os.path.exists(partial):
             os.remove(partial)
-        if isinstance(error, OSError):
-            raise write_error(path, error, size) from None
+        # torch's zip writer wraps the OSError of a full disk in a RuntimeError
+        cause = error.__context__ if isinstance(error, RuntimeError) else error
+        if isinstance(cause, OSError):
+            raise write_error(path, cause, size) from None
         raise
 
 
@@ -375,7 +381,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)  # before the network: its initial weights are drawn from it
     torch.backends.cudnn.deterministic = args.torch_deterministic
     vector_env.reset(seed=args.seed)
-    eval_env.reset(seed=args.seed + 10_000)  # evaluation never replays a training seed
+    eval_seed = args.seed + 10_000  # evaluation never replays a training seed
     rng = sampling_rng(args.seed)
     agent = Agent(obs_space, num_actions, args.hidden_size).to(device)
     if args.load_model is not None:
@@ -443,6 +449,7 @@ if __name__ == "__main__":
         if not args.track:  # W&B writes there too; else it holds only the empty event file
             shutil.rmtree(run_dir)
         raise line from None
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -454,16 +461,23 @@ if __name__ == "__main__":
     scalars = []  # (tag, value, step)
 
     def write_scalars(close=False):
+        # A NaN or infinite loss or return: the run diverged, and stops with what it logged.
+        diverged = next((scalar for scalar in scalars if not math.isfinite(scalar[1])), None)
+        if diverged:
+            scalars.append(("charts/diverged", 1.0, diverged[2]))
         with envs.signals_held():
             try:
                 for scalar in scalars:
                     writer.add_scalar(*scalar)
                 scalars.clear()
                 writer.flush()  # waits for the writer thread: a write that failed there raises
-                if close:
+                if close or diverged:
                     writer.close()
             except OSError as error:
                 raise write_error(event_file, error) from None
+        if diverged:
+            tag, value, step = diverged
+            raise SystemExit(f"error: training diverged at global_step={step}: {tag}={value}")
 
     episode, global_step, train_seconds, regret = 0, 0, 0.0, 0.0
     # Ctrl-C, or a kill, stops the run at the end of this block with what was logged so far
@@ -533,7 +547,9 @@ if __name__ == "__main__":
                     )
                 if evaluate_now:
                     evaluations = global_step // args.eval_interval
-                    greedy = evaluate(eval_env, agent, device, args.interval_eval_episodes)
+                    greedy = evaluate(
+                        eval_env, agent, device, args.interval_eval_episodes, eval_seed
+                    )
                     scalars.append(("charts/greedy_return", greedy["mean_return"], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
                 if report or time.perf_counter() - last_print >= 30.0:
@@ -567,7 +583,7 @@ if __name__ == "__main__":
                 f"{expected_return:.3f}, sampling policy {stochastic:.3f}, "
                 f"optimum {ruler.optimum:.3f}"
             )
-        evaluation = evaluate(eval_env, agent, device, args.eval_episodes)
+        evaluation = evaluate(eval_env, agent, device, args.eval_episodes, eval_seed)
         for episode, episode_return in enumerate(evaluation["returns"]):
             scalars.append(("eval/episodic_return", episode_return, episode))
         summary = {"eval_mean_return": evaluation["mean_return"]}

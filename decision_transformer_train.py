@@ -581,6 +581,7 @@ if __name__ == "__main__":
         if is_disk_full(error):
             raise no_space_left(run_dir, error, space_needed()) from None
         raise
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     held_writes(writer, space_needed)
     hyperparameters = {**vars(args), "precision": f"{precision} ({precision_reason})"}
     writer.add_text(
@@ -647,6 +648,14 @@ if __name__ == "__main__":
                         "charts/learning_rate", optimizer.param_groups[0]["lr"], update
                     )
                     writer.add_scalar("charts/SPS", update / train_seconds, update)  # updates/s
+                    if not math.isfinite(action_loss):  # diverged: the run stops with its logs
+                        writer.add_scalar("charts/diverged", 1.0, update)
+                        writer.flush()
+                        writer.close()
+                        raise SystemExit(
+                            f"error: training diverged at update={update}: "
+                            f"losses/action_mse={action_loss}"
+                        )
                 if report or overdue:
                     reported, last_print = update, time.perf_counter()
                     print(

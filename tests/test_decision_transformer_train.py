@@ -424,6 +424,17 @@ def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig=signal
     assert model.config.context == 5
 
 
+def test_a_diverging_run_stops_with_one_line_keeps_its_logs_and_is_marked(trained, tmp_path):
+    args = ["--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY, *TINY_EVAL]
+    flags = ["--total-updates", "20", "--learning-rate", "1e10"]
+    result = run_in_process(SCRIPT, *args, *flags, check=False)
+    assert_user_error(result, "error: training diverged at update=", "losses/action_mse=nan")
+    (run_dir,) = tmp_path.iterdir()
+    (step, value), *_ = read_scalars(run_dir)["charts/diverged"]  # closed and readable
+    assert value == 1.0 and f"update={step}:" in result.stderr
+    assert not (run_dir / "model").exists()
+
+
 def test_missing_wandb_or_moviepy_is_one_line_before_any_run(trained, tmp_path, monkeypatch):
     runs = tmp_path / "runs"
     args = ["--dataset", trained["dataset"], "--runs-dir", str(runs)]
@@ -463,7 +474,7 @@ def test_an_interrupted_ppo_run_keeps_the_episodes_so_far(tmp_path):
     path = tmp_path / "partial.pkl"
     result = interrupt_script(
         "ppo_continuous_action.py", "--total-timesteps", "40000", "--save-dataset", str(path),
-        "--runs-dir", str(tmp_path / "runs"),
+        "--runs-dir", str(tmp_path / "runs"), wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130, result.stderr
     with open(path, "rb") as f:
@@ -524,8 +535,8 @@ def test_the_run_says_its_precision_and_why(trained, tmp_path, monkeypatch):
     result = run_in_process(SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path),
                             *TINY, *TINY_EVAL, "--total-updates", "2", "--eval-episodes", "1",
                             "--no-save-model")  # fmt: skip
-    first_line = result.stdout.splitlines()[0]
-    assert "precision fp32 (auto: this CPU has no native bf16 (AMX-BF16" in first_line
+    line = result.stdout.splitlines()[1]  # the first after the run folder's
+    assert "precision fp32 (auto: this CPU has no native bf16 (AMX-BF16" in line
     text = hyperparameters_text(result.summary["run_dir"])
     assert "|precision|fp32 (auto: this CPU has no native bf16" in text
 

@@ -214,15 +214,13 @@ def test_evaluation_streams_long_runs_and_keeps_the_first_10000_returns():
     # CartPole pays +1 a step, so the mean return must equal the mean length; pushing always
     # right ends each episode in about 10 steps, so 12,000 episodes take a few seconds
     vector_env = reinforce.make_envs("CartPole-v1", 10)
-    vector_env.reset(seed=0)
-    evaluation = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 12_000)
+    evaluation = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 12_000, 0)
     assert evaluation["mean_return"] == pytest.approx(evaluation["mean_length"], rel=1e-12)
     assert 8 < evaluation["mean_return"] < 11 and evaluation["success_rate"] is None
     assert 0 < evaluation["std_return"] < 2
     assert len(evaluation["returns"]) == 10_000  # the ones to log: the first 10,000
     # the running sums over ten chunks of 1,000 give the mean of the 10,000 returns
-    vector_env.reset(seed=0)
-    again = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 10_000)
+    again = reinforce.evaluate(vector_env, FixedPolicy([0.0, 1.0]), CPU, 10_000, 0)
     np.testing.assert_array_equal(again["returns"], evaluation["returns"])
     assert again["mean_return"] == pytest.approx(np.mean(again["returns"]), rel=1e-12)
     assert again["std_return"] == pytest.approx(np.std(again["returns"]), rel=1e-6)
