@@ -851,7 +851,7 @@ if __name__ == "__main__":
         # Not writer.flush() here: the signal may come while the writer holds its own lock.
         kept = f"{run_dir} keeps the logs written so far" if run_dir else "nothing was written"
         print(f"interrupted at {stage}: {kept}", file=sys.stderr)
-        raise SystemExit(128 + signum)
+        raise SystemExit(130)  # after SIGTERM too, as every script and benchmark.py
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)

@@ -671,7 +671,7 @@ def test_an_interrupt_keeps_the_logs_and_says_where(local, tmp_path, sig):
             break
     process.send_signal(sig)
     stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 128 + sig, stderr
+    assert process.returncode == 130, stderr  # one convention: SIGTERM too
     (run_dir,) = runs.iterdir()
     assert re.fullmatch(
         rf"interrupted at the closed loop, target return \d+: {re.escape(str(run_dir))} keeps "
