@@ -956,6 +956,7 @@ if __name__ == "__main__":
         raise
     atexit.register(writer.close)  # an interrupted run's queued events are written on exit too
     held_writes(writer, space_needed)
+    print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),

@@ -82,13 +82,10 @@ def test_the_final_evaluation_is_the_same_with_or_without_evaluations_before_it(
     assert len(logs[1]["charts/greedy_return"]) >= 2  # evaluations came before the last
     assert logs[0]["eval/episodic_return"] == logs[1]["eval/episodic_return"]
     assert plain.summary["eval_mean_return"] == interval.summary["eval_mean_return"]
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_the_run_folder_is_named_first(name, tmp_path):
-    result = run(name, "--runs-dir", str(tmp_path))
-    first = result.stdout.splitlines()[0]
-    assert first == f"logging to {result.summary['run_dir']} (tensorboard --logdir {tmp_path})"
+    # and the first line named the run folder, for TensorBoard
+    first = plain.stdout.splitlines()[0]
+    run_dir, runs = plain.summary["run_dir"], tmp_path / "plain"
+    assert first == f"logging to {run_dir} (tensorboard --logdir {runs})"
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -141,6 +138,9 @@ def test_an_episode_budget_that_ends_before_learning_starts_is_an_error(name, tm
         flags += ["--batch-size", "16"]
     result = run(name, *flags, "--runs-dir", str(tmp_path), check=False)
     assert_user_error(result, "never trained", "before --learning-starts 450")
+    progress = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    if name in ("ddpg_continuous_action", "td3_continuous_action"):  # they show the TD loss
+        assert all("no update yet (learning starts after step 450)" in line for line in progress)
     (run_dir,) = tmp_path.iterdir()
     assert len(read_scalars(run_dir)["charts/episodic_return"]) == 2  # its logs are kept
 
