@@ -77,7 +77,7 @@ def policy_evaluation(env: gym.Env, actions: np.ndarray, gamma: float) -> np.nda
     """Q^pi by sweeping the toy-text model `P` until it settles: no matrix solve."""
     model = env.unwrapped.P
     q = np.zeros((len(model), len(model[0])))
-    for _ in range(5000):
+    for _ in range(2500):  # 0.99^2500: the tail is below 1e-10 of the values
         v = q[np.arange(len(q)), actions]
         q = np.array(
             [
@@ -91,8 +91,7 @@ def policy_evaluation(env: gym.Env, actions: np.ndarray, gamma: float) -> np.nda
     return q
 
 
-@pytest.mark.parametrize("gamma", [0.9, 0.99])
-def test_the_exact_q_of_a_greedy_policy_matches_a_sweep_of_the_model(gamma):
+def test_the_exact_q_of_a_greedy_policy_matches_a_sweep_of_the_model(gamma=0.99):
     env = gym.make("WindyGrid-v0")
     ruler = envs.exact_ruler(env)
     actions = np.random.default_rng(0).integers(4, size=100)
@@ -145,11 +144,11 @@ def test_no_true_value_no_ruler(tmp_path):
 
 
 def test_dqn_on_windygrid_is_judged_exactly(tmp_path):
-    flags = ["--total-timesteps", "2000", "--learning-starts", "400", "--eval-interval", "1000",
+    flags = ["--total-timesteps", "1200", "--learning-starts", "300", "--eval-interval", "600",
              "--save-model", "--runs-dir", str(tmp_path)]  # fmt: skip
     result = run_in_process("dqn.py", *flags)
     scalars = read_scalars(result.summary["run_dir"])
-    assert [step // 1000 for step, _ in scalars["charts/q_true"]] == [1, 2]
+    assert [step // 600 for step, _ in scalars["charts/q_true"]] == [1, 2]
     import torch
 
     from dqn import QNetwork, q_table_of

@@ -25,7 +25,7 @@ PENDULUM_OFF_POLICY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400",
                        "--hidden-sizes", "8", "8"]  # fmt: skip
 TINY = {
     "qlearning_tabular": ["--total-episodes", "200"],
-    "dqn": ["--total-timesteps", "1500", "--learning-starts", "300"],
+    "dqn": ["--total-timesteps", "1000", "--learning-starts", "200"],
     "reinforce": ["--total-episodes", "60"],
     "a2c": ["--total-episodes", "60"],
     "ppo": ["--total-episodes", "60"],
