@@ -39,6 +39,8 @@ class Args:
     """the picture's title (default: the env id and the budget)"""
     max_steps: int | None = None
     """draw only the points up to this env step (default: all of them)"""
+    ylabel: str = "episode return"
+    """the y axis's label"""
     out: str = "learning_curves.png"
     """the PNG written"""
     seed: int = 1
@@ -113,7 +115,7 @@ if __name__ == "__main__":
             + ("" if final is None else f", last point {final:.1f}")
         )
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel(args.ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     figure.suptitle(

@@ -105,6 +105,7 @@ def test_target_smoothing_noise_is_clipped_and_the_action_kept_in_bounds():
 
 
 def test_the_target_takes_the_smaller_critic_stops_at_a_termination_and_bootstraps_else():
+    # (and with --no-clipped-double-q, the first critic's value: DDPG's one critic)
     agent = agent_of(Actor(OBS, ACTIONS, (4,)), constant_critic(1.0, 2.0))
     target_agent = agent_of(Actor(OBS, ACTIONS, (4,)), constant_critic(5.0, 3.0))
     batch = a_batch()  # rows 1 and 3 terminated; 0 and 2 not (a time-limit cut is stored so)
@@ -116,6 +117,11 @@ def test_the_target_takes_the_smaller_critic_stops_at_a_termination_and_bootstra
     assert losses["losses/qf1_values"].item() == pytest.approx(1.0)
     assert losses["losses/qf2_values"].item() == pytest.approx(2.0)
     assert "losses/actor_loss" not in losses  # step 1: no actor update with frequency 2
+    args = Args(gamma=0.5, policy_frequency=2, clipped_double_q=False)  # the first's 5 alone
+    agent = agent_of(Actor(OBS, ACTIONS, (4,)), constant_critic(1.0, 2.0))  # not yet stepped
+    losses = td3_update(agent, target_agent, optimizers_of(agent), batch, 1, args)
+    targets = np.array([0 + 0.5 * 5.0, 1.0, 2 + 0.5 * 5.0, 3.0])
+    assert losses["losses/qf1_loss"].item() == pytest.approx(np.mean((1.0 - targets) ** 2))
 
 
 def test_the_actor_and_the_targets_move_every_policy_frequency_steps_the_critics_every_step():
