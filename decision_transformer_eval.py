@@ -18,7 +18,6 @@ import io
 import json
 import math
 import os
-import pickle
 import random
 import re
 import shutil
@@ -48,6 +47,8 @@ from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from transformers import DecisionTransformerModel
 
+import envs
+
 
 @dataclass
 class Args:
@@ -74,7 +75,7 @@ class Args:
     model: str = "edbeeching/decision-transformer-gym-hopper-medium"
     """Hub id of the checkpoint, or a local folder written by `save_pretrained`"""
     dataset: str = "data/hopper-medium-v2.pkl"
-    """file in `--dataset-repo` on the Hub, or a local D4RL-format pickle of trajectory dicts"""
+    """a D4RL-layout pickle, Minari dataset folder or Minari id; or a pickle in `--dataset-repo`"""
     dataset_repo: str = "edbeeching/decision_transformer_gym_replay"
     """Hub dataset repository that holds `--dataset`"""
     cache_dir: Annotated[
@@ -336,67 +337,27 @@ def load_model(name, cache_dir=None):
 
 
 def load_dataset(name, repo_id, cache_dir=None):
-    """List of trajectory dicts from a local pickle or a Hub dataset file; one-line SystemExit."""
-    if is_local_path(name, "dataset"):
-        path = os.path.expanduser(name)
-        if not os.path.isfile(path):
-            raise SystemExit(f"error: dataset file not found: {name}; pass --dataset FILE.pkl")
-    else:
-        reason = hub_unreachable(repo_id, name, "dataset")
-        try:
-            path = huggingface_hub.hf_hub_download(
-                repo_id=repo_id,
-                filename=name,
-                repo_type="dataset",
-                cache_dir=cache_dir,
-                local_files_only=reason is not None,
-            )
-        except Exception as e:
-            why = reason or describe(e)
-            raise SystemExit(
-                f"error: could not fetch '{name}' from Hub dataset '{repo_id}' ({why}) nor from "
-                f"the cache {cache_name(cache_dir)}, and there is no local file {name}; pass a "
-                "local D4RL-format pickle: --dataset FILE.pkl (and --model FOLDER)"
-            ) from None
+    """The trajectory dicts of `envs.load_dataset` (a local pickle, a Minari dataset folder or
+    id), or of a pickle in a Hub dataset; one-line SystemExit."""
+    if is_local_path(name, "dataset") or not name.endswith((".pkl", ".pickle")):
+        return envs.load_dataset(name)
+    reason = hub_unreachable(repo_id, name, "dataset")
     try:
-        with open(path, "rb") as f:
-            trajectories = pickle.load(f)
+        path = huggingface_hub.hf_hub_download(
+            repo_id=repo_id,
+            filename=name,
+            repo_type="dataset",
+            cache_dir=cache_dir,
+            local_files_only=reason is not None,
+        )
     except Exception as e:
-        raise SystemExit(f"error: could not read the pickle {path}: {describe(e)}") from None
-    if not isinstance(trajectories, list) or not trajectories:
-        raise SystemExit(f"error: {path} does not hold a non-empty list of trajectory dicts")
-    return trajectories
-
-
-def check_dataset(trajectories, state_dim, act_dim):
-    """SystemExit unless every trajectory has observations (T, state_dim), actions (T, act_dim)
-    and rewards (T,) as the model expects, all finite numbers."""
-    for i, traj in enumerate(trajectories):
-        if not isinstance(traj, dict) or not {"observations", "actions", "rewards"} <= traj.keys():
-            raise SystemExit(
-                f"error: trajectory {i} is not a dict with observations, actions and rewards"
-            )
-        obs, act = np.asarray(traj["observations"]), np.asarray(traj["actions"])
-        length = np.asarray(traj["rewards"]).size
-        if length == 0 or obs.shape != (length, state_dim) or act.shape != (length, act_dim):
-            raise SystemExit(
-                f"error: trajectory {i} has observations {obs.shape}, actions {act.shape} and "
-                f"{length} rewards; the model expects ({length}, {state_dim}) states and "
-                f"({length}, {act_dim}) actions: dataset and checkpoint do not match"
-            )
-        for field in ("observations", "actions", "rewards"):
-            try:
-                values = np.asarray(traj[field], dtype=np.float64).reshape(length, -1)
-            except (TypeError, ValueError):
-                raise SystemExit(f"error: trajectory {i}: its {field} are not numbers") from None
-            bad = np.argwhere(~np.isfinite(values))
-            if bad.size:  # nan or inf would pass through every statistic, into the plots
-                step, column = bad[0]
-                more = f" ({len(bad) - 1} more not finite)" if len(bad) > 1 else ""
-                raise SystemExit(
-                    f"error: trajectory {i}: its {field} hold {values[step, column]} at step "
-                    f"{step}{more}; the data must be finite numbers"
-                )
+        why = reason or describe(e)
+        raise SystemExit(
+            f"error: could not fetch '{name}' from Hub dataset '{repo_id}' ({why}) nor from "
+            f"the cache {cache_name(cache_dir)}, and there is no local file {name}; pass a "
+            "local D4RL-layout pickle or Minari dataset: --dataset FILE.pkl (and --model FOLDER)"
+        ) from None
+    return envs.load_dataset(path)
 
 
 def check_env(env_id, state_dim, act_dim):
@@ -883,7 +844,9 @@ if __name__ == "__main__":
     args.return_scale = args.return_scale or getattr(cfg, "return_scale", 1000.0)
     trajectories = load_dataset(args.dataset, args.dataset_repo, args.cache_dir)
     # Every check that can fail comes before the run folder: a refused run leaves nothing.
-    check_dataset(trajectories, cfg.state_dim, cfg.act_dim)
+    envs.check_dataset(
+        trajectories, args.dataset, (cfg.state_dim,), (cfg.act_dim,), shapes_of="the model"
+    )
     if hasattr(cfg, "state_mean"):  # the statistics the model was trained with
         state_mean, state_std = (
             np.array(x, dtype=np.float32) for x in (cfg.state_mean, cfg.state_std)

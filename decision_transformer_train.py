@@ -16,7 +16,6 @@ import errno
 import glob
 import math
 import os
-import pickle
 import random
 import re
 import shutil
@@ -65,7 +64,7 @@ class Args:
     env_id: str = "Hopper-v5"
     """the environment the data was logged in, for the closed-loop evaluations"""
     dataset: str = "data/hopper-medium-replay-v2.pkl"
-    """a local D4RL-format pickle (a list of trajectory dicts), or a file in --dataset-repo"""
+    """a D4RL-layout pickle, Minari dataset folder or Minari id; or a pickle in --dataset-repo"""
     dataset_repo: str = "edbeeching/decision_transformer_gym_replay"
     """the Hugging Face Hub dataset repository that holds --dataset, when it is no local file"""
     total_updates: int = 100_000
@@ -164,9 +163,11 @@ def check_args(args: Args) -> None:
 
 
 def load_trajectories(name: str, repo_id: str) -> list:
-    """The pickled list of trajectory dicts in a local file, or in a file of a Hub dataset."""
+    """The trajectory dicts of `envs.load_dataset` (a local pickle, a Minari dataset folder or
+    id); a pickle's name that is none of these is a file of the Hub dataset `repo_id`."""
     path = os.path.expanduser(name)
-    if not os.path.exists(path) and not name.startswith(("/", ".", "~")):
+    hub_file = name.endswith((".pkl", ".pickle")) and not name.startswith(("/", ".", "~"))
+    if hub_file and not os.path.exists(path):
         # a file inside a Hub dataset repository: from the Hub's cache, else downloaded into it
         huggingface_hub.utils.logging.set_verbosity_error()  # its retries' warnings: one line
         try:
@@ -181,56 +182,11 @@ def load_trajectories(name: str, repo_id: str) -> list:
             except Exception as error:
                 raise SystemExit(
                     f"error: --dataset {name} is no local file, and the Hub dataset {repo_id} "
-                    f"could not give it ({type(error).__name__}); pass a local pickle"
+                    f"could not give it ({type(error).__name__}); pass a local pickle or a "
+                    "Minari dataset"
                 ) from None
-    try:
-        with open(path, "rb") as f:
-            return pickle.load(f)
-    except FileNotFoundError:
-        raise SystemExit(f"error: --dataset: no such file {name}") from None
-    except Exception as error:  # a truncated file, another format, a folder...
-        raise SystemExit(f"error: cannot read --dataset {name}: {error}") from None
-
-
-def check_trajectories(trajectories) -> tuple[int, int]:
-    """The state and action sizes, after checking the layout: one line for the first problem."""
-    if not isinstance(trajectories, list) or not trajectories:
-        raise SystemExit("error: --dataset must hold a non-empty list of trajectory dicts")
-    state_dim = act_dim = None
-    for i, trajectory in enumerate(trajectories):
-        if not isinstance(trajectory, dict) or not {"observations", "actions", "rewards"} <= set(
-            trajectory
-        ):
-            raise SystemExit(f"error: trajectory {i} is no dict of observations, actions, rewards")
-        try:
-            obs, actions, rewards = (
-                np.asarray(trajectory[key], dtype=np.float64)
-                for key in ("observations", "actions", "rewards")
-            )
-        except (TypeError, ValueError):
-            raise SystemExit(f"error: trajectory {i} holds values that are not numbers") from None
-        length = rewards.size
-        if state_dim is None and obs.ndim == actions.ndim == 2:  # trajectory 0 sets the sizes
-            state_dim, act_dim = obs.shape[1], actions.shape[1]
-        if not (
-            length >= 1
-            and rewards.shape == (length,)
-            and obs.shape == (length, state_dim)
-            and actions.shape == (length, act_dim)
-        ):
-            expected = (
-                f"({length}, {state_dim}), ({length}, {act_dim}) and ({length},), as trajectory 0"
-                if state_dim
-                else "(T, state size), (T, action size) and (T,)"
-            )
-            raise SystemExit(
-                f"error: trajectory {i} has observations {obs.shape}, actions {actions.shape} "
-                f"and rewards {rewards.shape}; expected {expected}"
-            )
-        for key, values in (("observations", obs), ("actions", actions), ("rewards", rewards)):
-            if not np.isfinite(values).all():
-                raise SystemExit(f"error: trajectory {i}: its {key} hold NaN or infinite values")
-    return state_dim, act_dim
+        return envs.load_dataset(path)
+    return envs.load_dataset(name)
 
 
 def returns_to_go(rewards: np.ndarray) -> np.ndarray:
@@ -500,21 +456,14 @@ if __name__ == "__main__":
     if args.capture_video:  # MuJoCo reads it when first imported: render off-screen, no display
         os.environ.setdefault("MUJOCO_GL", "egl")
     trajectories = load_trajectories(args.dataset, args.dataset_repo)
-    state_dim, act_dim = check_trajectories(trajectories)
     probe_env = envs.make(args.env_id, render_mode="rgb_array" if args.capture_video else None)
-    if probe_env.observation_space.shape != (state_dim,) or probe_env.action_space.shape != (
-        act_dim,
-    ):
-        raise SystemExit(
-            f"error: {args.env_id} has observations {probe_env.observation_space.shape} and "
-            f"actions {probe_env.action_space.shape}; the dataset's are ({state_dim},) and "
-            f"({act_dim},)"
-        )
+    (state_dim,), (act_dim,) = probe_env.observation_space.shape, probe_env.action_space.shape
+    envs.check_dataset(trajectories, args.dataset, (state_dim,), (act_dim,), args.env_id)
     if args.capture_video:
         envs.check_can_record(probe_env)
     probe_env.close()
     data = flatten_dataset(trajectories, args.return_scale, args.max_episode_steps)
-    episode_returns = np.array([np.sum(t["rewards"]) for t in trajectories])
+    episode_returns = envs.dataset_returns(trajectories)
     del trajectories  # the flat arrays hold all that training needs
 
     random.seed(args.seed)

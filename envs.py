@@ -11,7 +11,8 @@ from any program that has this folder on `sys.path`.
 Beside it, what belongs to an environment rather than to an algorithm: `make` (one error line
 for a bad id), `ExactRuler` (the exact expected return of a policy on an env that exposes its
 transition model `P`, beside the optimum), `evaluate` (sampled episodes of a policy) and
-`record_episodes` (videos of them).
+`record_episodes` (videos of them); and the logged data of the offline scripts, `load_dataset`
+(D4RL-layout pickles, Minari datasets), `check_dataset`, `transitions` and `normalized_score`.
 `python envs.py` prints the grid and its exact values.
 """
 
@@ -22,6 +23,7 @@ import contextlib
 import io
 import math
 import os
+import pickle
 import shutil
 import signal
 import sys
@@ -626,6 +628,176 @@ def allocate(make, needed: int, what: str):
     raise SystemExit(
         line + (", but not to this process (ulimit -v?)" if needed <= available else "")
     )
+
+
+# D4RL's reference returns (random policy, expert policy) of its MuJoCo tasks, by the env's
+# name without its version: Hopper-v5 is scored as D4RL's hopper (and Minari's, the same).
+D4RL_REFERENCES = {
+    "Hopper": (-20.272305, 3234.3),
+    "HalfCheetah": (-280.178953, 12135.0),
+    "Walker2d": (1.629008, 4592.3),
+    "Ant": (-325.6, 3879.7),
+}
+
+
+def normalized_score(env_id: str, episode_return):
+    """D4RL's normalised score, 100 (R - random) / (expert - random): 0 a random policy, 100
+    an expert; None for an env D4RL does not score."""
+    if (references := D4RL_REFERENCES.get(env_id.split("-")[0])) is None:
+        return None
+    random_return, expert_return = references
+    return 100 * (episode_return - random_return) / (expert_return - random_return)
+
+
+def load_dataset(name: str) -> list[dict]:
+    """Logged trajectories in D4RL's layout, one dict each: `observations`, `actions`,
+    `rewards`, `terminals` (a terminal state reached), `timeouts` and `next_observations` where
+    the data has them. `name` is a pickle of such a list (`--save-dataset`'s files, the Hub's
+    `decision_transformer_gym_replay` ones: a pickle can run code, read only trusted ones), a
+    Minari dataset's folder, or a Minari id in the local store (~/.minari/datasets, or
+    $MINARI_DATASETS_PATH). One error line for whatever cannot be read."""
+    path = os.path.expanduser(name)
+    if os.path.isfile(path):
+        try:
+            with open(path, "rb") as file:
+                trajectories = pickle.load(file)
+        except (EOFError, pickle.UnpicklingError) as error:
+            why = "empty" if os.path.getsize(path) == 0 else f"truncated or no pickle ({error})"
+            raise SystemExit(f"error: cannot read --dataset {name}: the file is {why}") from None
+        except Exception as error:  # a pickle of classes this program does not have...
+            raise SystemExit(f"error: cannot read --dataset {name}: {error}") from None
+        if not isinstance(trajectories, list) or not trajectories:
+            raise SystemExit(
+                f"error: --dataset {name} holds {type(trajectories).__name__}, not a "
+                "non-empty list of trajectory dicts (D4RL's layout)"
+            )
+        return trajectories
+    if not os.path.isdir(path) and (
+        name.endswith((".pkl", ".pickle")) or name.startswith(("/", ".", "~"))
+    ):
+        raise SystemExit(f"error: --dataset: no such file {name}")
+    try:
+        import minari
+    except ImportError:
+        raise SystemExit(
+            f"error: --dataset {name} is no file; a Minari dataset needs minari: "
+            "pip install 'minari[hdf5]'"
+        ) from None
+    with warnings.catch_warnings():  # its notes on optional metadata would bury the error
+        warnings.simplefilter("ignore")
+        try:
+            if os.path.isdir(path):  # a dataset's folder, or the data folder inside it
+                data = os.path.join(path, "data")
+                dataset = minari.MinariDataset(data if os.path.isdir(data) else path)
+            elif name in minari.list_local_datasets():
+                dataset = minari.load_dataset(name)
+            else:
+                store = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+                raise SystemExit(
+                    f"error: --dataset {name}: no such file, nor a Minari dataset in the local "
+                    f"store {store}; with a network: minari download {name}"
+                )
+            episodes = list(dataset.iterate_episodes())
+        except (OSError, ValueError, KeyError, AssertionError) as error:
+            raise SystemExit(f"error: cannot read the Minari dataset {name}: {error}") from None
+    if not episodes:
+        raise SystemExit(f"error: the Minari dataset {name} holds no episodes")
+    if not isinstance(episodes[0].observations, np.ndarray):
+        raise SystemExit(f"error: --dataset {name}: its observations are no arrays (a Dict space?)")
+    # Minari keeps T + 1 observations an episode: the last is the one after the last action.
+    return [
+        {
+            "observations": episode.observations[:-1],
+            "next_observations": episode.observations[1:],
+            "actions": episode.actions,
+            "rewards": episode.rewards,
+            "terminals": episode.terminations,
+            "timeouts": episode.truncations,
+        }
+        for episode in episodes
+    ]
+
+
+def check_dataset(
+    trajectories: list, name: str, obs_shape: tuple, action_shape: tuple, shapes_of="the env"
+) -> None:
+    """One error line for the first trajectory whose fields are missing, no numbers, shaped
+    other than one reward a step and the observations (T, *obs_shape) and actions
+    (T, *action_shape) of `shapes_of` (the env, or a model), with no steps, or NaN or infinite
+    (the first such value, where, and how many more)."""
+    expected = {"rewards": (), "observations": obs_shape, "actions": action_shape}
+    for i, trajectory in enumerate(trajectories):
+        if not isinstance(trajectory, dict) or not set(expected) <= set(trajectory):
+            raise SystemExit(
+                f"error: --dataset {name}: trajectory {i} is no dict of observations, actions "
+                "and rewards (D4RL's layout)"
+            )
+        length = None  # T, set by the rewards, which come first
+        for key in (*expected, "next_observations"):
+            if key not in trajectory:
+                continue
+            try:
+                values = np.asarray(trajectory[key], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise SystemExit(
+                    f"error: --dataset {name}: trajectory {i}'s {key} are not numbers"
+                ) from None
+            if length is None:
+                if values.shape == (0,):
+                    raise SystemExit(f"error: --dataset {name}: trajectory {i} has no steps")
+                if values.ndim != 1:
+                    raise SystemExit(
+                        f"error: --dataset {name}: trajectory {i}'s rewards have shape "
+                        f"{values.shape}, not (T,): one a step"
+                    )
+                length = len(values)
+            shape = (length, *expected.get(key, obs_shape))
+            if values.shape != shape:
+                raise SystemExit(
+                    f"error: --dataset {name}: trajectory {i}'s {key} have shape {values.shape}, "
+                    f"not {shape}: {shapes_of}'s {key.replace('next_', '')} are {shape[1:]} a step"
+                )
+            if not np.isfinite(values).all():
+                bad = np.argwhere(~np.isfinite(values))
+                more = f"; {len(bad) - 1} more not finite" if len(bad) > 1 else ""
+                raise SystemExit(
+                    f"error: --dataset {name}: trajectory {i}'s {key} at step {bad[0][0]} hold "
+                    f"{values[tuple(bad[0])]} (NaN or infinite{more})"
+                )
+
+
+def transitions(trajectories: list) -> dict:
+    """The trajectories' steps as one array each, float32 (bool `terminations`): `obs`,
+    `actions`, `rewards`, `next_obs`, `terminations` ("terminals", or "dones" in older files;
+    a time-limit cut is none). Without `next_observations`, each step's next observation is the
+    one after it, and the last step of a trajectory that did not terminate is left out: its
+    next state is unknown, and its value bootstraps from it."""
+    columns = {key: [] for key in ("obs", "actions", "rewards", "next_obs", "terminations")}
+    for trajectory in trajectories:
+        obs = np.asarray(trajectory["observations"], dtype=np.float32)
+        terminals = np.asarray(trajectory.get("terminals", trajectory.get("dones")), dtype=bool)
+        if terminals.shape != (len(obs),):
+            raise SystemExit(
+                "error: the dataset's trajectories need terminals (or dones), one a step"
+            )
+        if "next_observations" in trajectory:
+            next_obs, kept = np.asarray(trajectory["next_observations"], np.float32), len(obs)
+        else:  # a terminal step's next observation is never read: any will do
+            next_obs, kept = np.concatenate((obs[1:], obs[-1:])), len(obs) - (not terminals[-1])
+        for key, values in zip(
+            columns,
+            (obs, trajectory["actions"], trajectory["rewards"], next_obs, terminals),
+            strict=True,
+        ):
+            columns[key].append(
+                np.asarray(values, dtype=bool if key == "terminations" else np.float32)[:kept]
+            )
+    return {key: np.concatenate(values) for key, values in columns.items()}
+
+
+def dataset_returns(trajectories: list) -> np.ndarray:
+    """Each trajectory's undiscounted return."""
+    return np.array([float(np.sum(trajectory["rewards"])) for trajectory in trajectories])
 
 
 @contextlib.contextmanager

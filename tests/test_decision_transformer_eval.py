@@ -32,7 +32,6 @@ from decision_transformer_eval import (
     bootstrap_ci,
     check_args,
     check_can_record,
-    check_dataset,
     dataset_summary,
     iqm,
     is_local_path,
@@ -82,6 +81,11 @@ def hopper_trajectories(lengths, seed=0):
         trajectories.append(traj)
     env.close()
     return trajectories
+
+
+def check_dataset(trajectories, state_dim, act_dim):
+    """The script's check of its data: envs' own, against the model's sizes."""
+    envs.check_dataset(trajectories, "data.pkl", (state_dim,), (act_dim,), shapes_of="the model")
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +286,7 @@ def test_closed_loop_rtg_bookkeeping(model, trajectories):
 def test_load_errors(local, trajectories, tmp_path):
     with pytest.raises(SystemExit, match="error: model folder not found"):
         load_model(str(tmp_path / "no-such-model"))
-    with pytest.raises(SystemExit, match="error: dataset file not found"):
+    with pytest.raises(SystemExit, match="error: --dataset: no such file"):
         load_dataset(str(tmp_path / "missing.pkl"), repo_id="unused")
     (tmp_path / "empty").mkdir()
     with pytest.raises(SystemExit, match="is incomplete: it has no config.json and no model"):
@@ -301,22 +305,32 @@ def test_load_errors(local, trajectories, tmp_path):
     wrong = [
         {"observations": np.zeros((5, 17)), "actions": np.zeros((5, 6)), "rewards": np.ones(5)}
     ]
-    with pytest.raises(SystemExit, match=r"observations \(5, 17\).*do not match"):
+    with pytest.raises(
+        SystemExit, match=r"observations have shape \(5, 17\), not \(5, 11\): the model's"
+    ):
         check_dataset(wrong, 11, 3)
-    with pytest.raises(SystemExit, match="not a dict with observations"):
+    with pytest.raises(SystemExit, match="trajectory 0 is no dict of observations"):
         check_dataset([{"observations": np.zeros((5, 11))}], 11, 3)
 
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("rewards", np.nan, "trajectory 2: its rewards hold nan at step 7 (1 more not finite);"),
+        (
+            "rewards",
+            np.nan,
+            "trajectory 2's rewards at step 7 hold nan (NaN or infinite; 1 more not finite)",
+        ),
         (
             "observations",
             np.inf,
-            "trajectory 2: its observations hold inf at step 7 (21 more not finite);",
+            "trajectory 2's observations at step 7 hold inf (NaN or infinite; 21 more not finite)",
         ),
-        ("actions", -np.inf, "trajectory 2: its actions hold -inf at step 7 (5 more not finite);"),
+        (
+            "actions",
+            -np.inf,
+            "trajectory 2's actions at step 7 hold -inf (NaN or infinite; 5 more not finite)",
+        ),
     ],
     ids=["nan-rewards", "inf-observations", "inf-actions"],
 )
@@ -327,10 +341,12 @@ def test_non_finite_data_is_one_error_line(trajectories, field, value, message):
     with pytest.raises(SystemExit) as exit_info:
         check_dataset(bad, 11, 3)
     text = str(exit_info.value)
-    assert text.startswith(f"error: {message}") and "\n" not in text
+    assert text == f"error: --dataset data.pkl: {message}"
     strings = [dict(t) for t in trajectories]
     strings[0]["rewards"] = np.array(["a"] * LENGTHS[0], dtype=object)
-    with pytest.raises(SystemExit, match="^error: trajectory 0: its rewards are not numbers$"):
+    with pytest.raises(
+        SystemExit, match="^error: --dataset data.pkl: trajectory 0's rewards are not numbers$"
+    ):
         check_dataset(strings, 11, 3)
 
 
@@ -343,7 +359,7 @@ def test_refused_data_leaves_no_run_folder(local, trajectories, tmp_path):
         pickle.dump(bad, f)
     runs = tmp_path / "runs"
     for flags, fragment in [
-        (["--dataset", str(tmp_path / "nan.pkl")], "trajectory 1: its rewards hold nan at step 3"),
+        (["--dataset", str(tmp_path / "nan.pkl")], "trajectory 1's rewards at step 3 hold nan"),
         (["--dataset", local["dataset"], "--low-min-length", "500"],
          "no trajectory is longer than --low-min-length 500 steps (longest: 200)"),
     ]:  # fmt: skip

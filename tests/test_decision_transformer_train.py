@@ -32,10 +32,10 @@ from transformers import DecisionTransformerModel
 from transformers.utils import logging as transformers_logging
 
 import decision_transformer_eval
+import envs
 from decision_transformer_train import (
     Args,
     action_mse,
-    check_trajectories,
     flatten_dataset,
     learning_rate_at,
     make_model,
@@ -205,8 +205,7 @@ def test_save_dataset_writes_the_training_episodes(hopper_data):
         assert t["terminals"].dtype == bool and t["terminals"][-1] and not t["terminals"][:-1].any()
         assert not t["timeouts"].any()
     # what the Decision Transformer scripts read
-    decision_transformer_eval.check_dataset(trajectories, 11, 3)
-    assert check_trajectories(trajectories) == (11, 3)
+    envs.check_dataset(trajectories, hopper_data["path"], (11,), (3,))  # both DT scripts' check
 
 
 def test_d4rl_trajectories_split_envs_and_mark_time_limits():
@@ -346,13 +345,16 @@ def broken(**changes):
         ([], "non-empty list"),
         ({"observations": 1}, "non-empty list"),
         ([good_trajectory(), {"observations": np.zeros((3, 11))}], "trajectory 1 is no dict"),
-        (broken(rewards=np.full(30, np.nan)), "trajectory 1: its rewards hold NaN"),
-        (broken(observations=np.full((30, 11), np.inf)), "its observations hold NaN or inf"),
-        (broken(actions=np.zeros((29, 3))), "trajectory 1 has observations (30, 11)"),
-        (broken(observations=np.zeros((30, 12))), "expected (30, 11)"),
+        (broken(rewards=np.full(30, np.nan)), "trajectory 1's rewards at step 0 hold nan"),
+        (broken(observations=np.full((30, 11), np.inf)), "observations at step 0 hold inf (NaN"),
+        (broken(actions=np.zeros((29, 3))), "trajectory 1's actions have shape (29, 3), not"),
+        (broken(observations=np.zeros((30, 12))), "observations have shape (30, 12), not (30, 11)"),
         (broken(rewards=np.array(["a"] * 30)), "not numbers"),
-        ([{**good_trajectory(), "observations": np.zeros((30, 5))}], "Hopper-v5 has observations"),
-        ([{"observations": 5.0, "actions": 1.0, "rewards": 2.0}], "expected (T, state size)"),
+        (
+            [{**good_trajectory(), "observations": np.zeros((30, 5))}],
+            "Hopper-v5's observations are",
+        ),
+        ([{"observations": 5.0, "actions": 1.0, "rewards": 2.0}], "rewards have shape (), not"),
     ],
     ids=[
         "empty",
@@ -480,7 +482,7 @@ def test_an_interrupted_ppo_run_keeps_the_episodes_so_far(tmp_path):
     with open(path, "rb") as f:
         trajectories = pickle.load(f)
     assert f"{path} keeps the {len(trajectories)} episodes so far" in result.stderr
-    assert check_trajectories(trajectories) == (11, 3)
+    envs.check_dataset(trajectories, str(path), (11,), (3,))
     steps = int(result.stderr.split("global_step=")[1].split(":")[0])
     assert sum(len(t["rewards"]) for t in trajectories) >= steps  # the batch in hand too
     assert not os.path.exists(f"{path}.partial")
