@@ -110,7 +110,8 @@ class Args:
     load_model: str | None = None
     """path of a saved agent.pt to evaluate, instead of training"""
     save_dataset: str | None = None
-    """write every training episode to this new pickle, in the D4RL layout (offline RL data)"""
+    """write every training episode (with --load-model: the budget's sampled episodes of that fixed
+    policy, as D4RL's "medium") to this new pickle, in the D4RL layout (offline RL data)"""
     runs_dir: str = "runs"
     """the folder that holds the run folders"""
 
@@ -155,9 +156,6 @@ def check_args(args: Args) -> None:
         ),
         f"--load-model: no such file {args.load_model}": (
             args.load_model is not None and not os.path.exists(args.load_model)
-        ),
-        "--save-dataset keeps training episodes: --load-model trains none": (
-            args.save_dataset is not None and args.load_model is not None
         ),
     }
     if args.save_dataset is not None:  # never overwrite data, never lose it at the end
@@ -654,7 +652,7 @@ if __name__ == "__main__":
         recent_returns = deque(maxlen=100)  # for the progress line; memory stays flat
         progress, reported_progress, evaluations = 0.0, 0.0, 0
         started = last_print = time.perf_counter()
-        while args.load_model is None and progress < 1:
+        while (args.load_model is None or args.save_dataset is not None) and progress < 1:
             # the last batch holds only the episodes left (no more than num_steps: each has a step),
             # and starts none once the steps left are spent: it overshoots by its last ones only
             num_episodes = min(args.num_steps, (args.total_episodes or math.inf) - episode)
@@ -665,6 +663,18 @@ if __name__ == "__main__":
             )  # fmt: skip
             if args.save_dataset is not None:
                 dataset += d4rl_trajectories(batch, action_space)
+            if args.load_model is not None:  # a fixed policy's episodes, as data: no update
+                episode += len(batch["episode_returns"])
+                global_step += int(batch["valid"].sum())
+                recent_returns.extend(batch["episode_returns"])
+                progress = budget_spent(episode, global_step, args)
+                if progress >= 1 or time.perf_counter() - last_print >= 30.0:
+                    last_print = time.perf_counter()
+                    print(
+                        f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
+                        f"global_step={global_step} mean_return={np.mean(recent_returns):.2f}"
+                    )
+                continue
             if args.anneal_lr:  # linearly to 0 over the budget that ends the run first
                 optimizer.param_groups[0]["lr"] = (1 - progress) * args.learning_rate
             valid = batch["valid"]

@@ -237,11 +237,6 @@ def test_save_dataset_refusals(hopper_data, tmp_path):
     folder = run_in_process("ppo_continuous_action.py", "--save-dataset",
                             str(tmp_path / "no" / "x.pkl"), check=False)  # fmt: skip
     assert_user_error(folder, "no such folder")
-    (tmp_path / "agent.pt").write_bytes(b"")
-    load = run_in_process("ppo_continuous_action.py", "--save-dataset", str(tmp_path / "y.pkl"),
-                          "--load-model", str(tmp_path / "agent.pt"), check=False)  # fmt: skip
-    assert_user_error(load, "--load-model trains none")
-    assert not (tmp_path / "y.pkl").exists()
 
 
 def learnable_trajectories(lengths, seed=0):

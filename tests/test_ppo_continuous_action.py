@@ -216,3 +216,51 @@ def test_a_full_disk_where_the_logs_go_still_saves_the_dataset(tmp_path, monkeyp
     assert keeps.startswith(f"{path} keeps the ") and "events.out.tfevents" in error
     with open(path, "rb") as file:
         assert len(pickle.load(file)) >= 1
+
+
+def test_a_saved_policy_collects_a_dataset_of_its_own_episodes(tmp_path):
+    flags = ["--env-id", "Pendulum-v1", "--num-steps", "400", "--hidden-size", "8",
+             "--eval-episodes", "2", "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+    trained = run_in_process("ppo_continuous_action.py", *flags, "--total-timesteps", "800",
+                             "--save-model")  # fmt: skip
+    trained_state = torch.load(
+        os.path.join(trained.summary["run_dir"], "agent.pt"), weights_only=True
+    )
+    state = {name: weight.clone() for name, weight in trained_state.items()}
+    # a policy of its own, told apart from the trained one: its mean action 1 higher, std 0.25
+    state["actor_mean.4.bias"] += 1.0
+    state["actor_logstd"].fill_(math.log(0.25))
+    torch.save(state, model := str(tmp_path / "shifted.pt"))
+    path = tmp_path / "new.pkl"
+    collected = run_in_process(
+        "ppo_continuous_action.py", *flags, "--load-model", model, "--save-dataset", str(path),
+        "--total-timesteps", "1000", "--save-model",
+    )  # fmt: skip
+    summary = collected.summary
+    assert summary["run_dir"].endswith("-eval")  # no training run, for eval_stats.py
+    with open(path, "rb") as file:
+        trajectories = pickle.load(file)
+    steps = sum(len(t["rewards"]) for t in trajectories)
+    # the budget, overshot by the episode under way at most (Pendulum's are 200 steps)
+    assert steps == summary["env_steps"] and 1000 <= steps < 1000 + 200
+    for t in trajectories:
+        assert len(t["rewards"]) == 200 and np.isfinite(t["rewards"].sum())
+        assert not t["terminals"].any() and t["timeouts"].tolist() == [False] * 199 + [True]
+    # the policy stayed fixed: the same weights and statistics after collecting, no update
+    after = torch.load(os.path.join(summary["run_dir"], "agent.pt"), weights_only=True)
+    assert state.keys() == after.keys()
+    assert all(torch.equal(state[name], after[name]) for name in state)
+    assert not [tag for tag in read_scalars(summary["run_dir"]) if tag.startswith("losses/")]
+    # the data's actions are its samples, its mean plus noise of its std; not the trained one's
+    obs, actions = (np.concatenate([t[key] for t in trajectories]) for key in
+                    ("observations", "actions"))  # fmt: skip
+    assert np.abs(actions).max() < 2.0  # none clipped: the noise is whole
+
+    def noise_under(weights):  # actions less the policy's mean, were they this policy's
+        agent = pca.Agent(gym.spaces.Box(-np.inf, np.inf, (3,)), gym.spaces.Box(-2, 2, (1,)), 8)
+        agent.load_state_dict(weights)
+        return actions - pca.sample_actions(pca.numpy_actor(agent), obs, None, greedy=True)
+
+    noise = noise_under(state)
+    assert abs(noise.mean()) < 0.025 and 0.225 < noise.std() < 0.275
+    assert noise_under(trained_state).mean() == pytest.approx(1.0, abs=0.025)  # 1 lower
