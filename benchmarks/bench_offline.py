@@ -1,0 +1,435 @@
+"""TD3+BC and IQL: the speed of one update of td3_bc.py and iql.py beside plain PyTorch's.
+
+Updates per second on a CPU, no env, no logging: ours is the script's own update function
+(`td3_bc_update`, `iql_update` and the actor's cosine schedule) on the script's networks (the
+twin critics as one batched `TwinCritic`, fused Adam, one `_foreach_lerp_` for the targets);
+the baseline is the same algorithm written as CORL writes it (corl-team/CORL,
+algorithms/offline/td3_bc.py and iql.py), in plain PyTorch here: each critic its own
+nn.Sequential (TD3+BC: two critics, two Adams; IQL: one TwinQ module of two MLPs, one Adam),
+Adam not fused, the targets' Polyak step a Python loop over parameters, the TD3+BC actor's
+loss backpropagated into the critic's weights too, each loss read with `.item()` for its log.
+Same hyperparameters on both sides: batch 256, 256-256 ReLU, lr 3e-4, gamma 0.99, tau 0.005;
+TD3+BC alpha 2.5, policy noise 0.2, noise clip 0.5, policy frequency 2; IQL expectile 0.7,
+beta 3, weights clipped at 100, deterministic actor. `--corl DIR` adds CORL's own trainers
+(`TD3_BC(...).train(batch)`, `ImplicitQLearning(...).train(batch)`) from local copies of its
+files in DIR (they import DIR/corl_local.py).
+
+The data: random Hopper-shaped tensors (11-dim observations, 3-dim actions in [-1, 1],
+100,000 transitions), built once; every side samples 256 indices per update, ours with the
+script's `sample`, the others as CORL's ReplayBuffer does. Interleaved: each round runs every
+implementation's block of `--updates` updates in turn (the order reversed every other round),
+after `--warmup-updates` untimed ones each, so a machine whose speed drifts slows them alike;
+the ratio ours / this is paired by round. The matmul floor: the FLOPs of one of our updates,
+counted by hand (`td3_bc_flops`, `iql_flops`), at this CPU's single-thread fp32 rate of a
+(256, 256) x (256, 256) torch.mm, timed in each round beside the updates.
+
+    python benchmarks/bench_offline.py [--algorithms td3_bc iql] [--rounds 5] [--updates 200]
+        [--warmup-updates 50] [--threads 1] [--corl DIR] [--seed 0]
+"""
+
+import argparse
+import copy
+import importlib.util
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import iql  # noqa: E402
+import td3_bc  # noqa: E402
+
+OBS_DIM, ACT_DIM, TRANSITIONS, BATCH, HIDDEN = 11, 3, 100_000, 256, (256, 256)
+NAMES = {"td3_bc": "TD3+BC", "iql": "IQL"}
+
+
+def make_data(seed: int) -> dict:
+    """Hopper-shaped random transitions, already normalised (as both scripts hold them)."""
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "obs": torch.randn(TRANSITIONS, OBS_DIM, generator=g),
+        "actions": torch.rand(TRANSITIONS, ACT_DIM, generator=g) * 2 - 1,
+        "rewards": torch.randn(TRANSITIONS, generator=g),
+        "next_obs": torch.randn(TRANSITIONS, OBS_DIM, generator=g),
+        "terminations": torch.rand(TRANSITIONS, generator=g) < 0.01,
+    }
+
+
+def corl_columns(data: dict) -> list:
+    """The data as CORL's ReplayBuffer holds it: rewards and dones (N, 1), dones float."""
+    return [data["obs"], data["actions"], data["rewards"][:, None], data["next_obs"],
+            data["terminations"].float()[:, None]]  # fmt: skip
+
+
+def corl_sample(columns: list, rng: np.random.RandomState) -> list:
+    """CORL's ReplayBuffer.sample: numpy indices, the tensors indexed with them."""
+    indices = rng.randint(0, len(columns[0]), size=BATCH)
+    return [column[indices] for column in columns]
+
+
+# Ours: the scripts' networks, optimizers and update functions, set up as their main blocks do.
+
+
+def ours(algorithm: str, data: dict, seed: int):
+    """A function running `n` of our updates, with its own networks and sampling stream."""
+    module = td3_bc if algorithm == "td3_bc" else iql
+    args = module.Args(seed=seed)
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
+    torch.manual_seed(seed)
+    nets = {
+        "normalizer": module.Normalizer(obs_space),
+        "actor": module.Actor(obs_space, action_space, args.hidden_sizes),
+        "critic": module.TwinCritic(obs_space, action_space, args.hidden_sizes),
+    }
+    if algorithm == "iql":
+        nets["value"] = iql.ValueNetwork(obs_space, args.hidden_sizes)
+    agent = nn.ModuleDict(nets)
+    target_agent = copy.deepcopy(agent)
+    optimizers = {
+        name: torch.optim.Adam(agent[name].parameters(), lr=args.learning_rate, fused=True)
+        for name in nets
+        if name != "normalizer"
+    }
+    rng, step = module.sampling_rng(seed), 0
+    if algorithm == "iql":
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+            optimizers["actor"], args.total_updates
+        )
+
+    def run(n: int) -> None:
+        nonlocal step
+        for _ in range(n):
+            step += 1
+            batch = module.sample(data, rng, args.batch_size)
+            if algorithm == "td3_bc":
+                td3_bc.td3_bc_update(agent, target_agent, optimizers, batch, step, args)
+            else:
+                iql.iql_update(agent, target_agent, optimizers, batch, args)
+                schedule.step()
+
+    return run
+
+
+# The baseline: plain PyTorch, CORL's way (written from reading its files, not copied).
+
+
+def mlp(sizes, output=None) -> nn.Sequential:
+    """Linear-ReLU layers, a last Linear, then `output` (an activation module) if given."""
+    layers = []
+    for fan_in, fan_out in zip(sizes[:-2], sizes[1:-1], strict=True):
+        layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
+    layers.append(nn.Linear(sizes[-2], sizes[-1]))
+    return nn.Sequential(*layers, *([output] if output is not None else []))
+
+
+def polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """CORL's soft_update: one copy_ per parameter, in a Python loop."""
+    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
+        target_param.data.copy_((1 - tau) * target_param.data + tau * param.data)
+
+
+def baseline_td3_bc(columns: list, seed: int, lr=3e-4, gamma=0.99, tau=0.005, alpha=2.5,
+                    policy_noise=0.2, noise_clip=0.5, policy_freq=2):  # fmt: skip
+    torch.manual_seed(seed)
+    actor = mlp([OBS_DIM, *HIDDEN, ACT_DIM], nn.Tanh())  # max_action 1: no scaling
+    q1, q2 = mlp([OBS_DIM + ACT_DIM, *HIDDEN, 1]), mlp([OBS_DIM + ACT_DIM, *HIDDEN, 1])
+    actor_target, q1_target, q2_target = (copy.deepcopy(m) for m in (actor, q1, q2))
+    actor_opt, q1_opt, q2_opt = (torch.optim.Adam(m.parameters(), lr=lr) for m in (actor, q1, q2))
+    rng, step = np.random.RandomState(seed), 0
+
+    def run(n: int) -> None:
+        nonlocal step
+        for _ in range(n):
+            step += 1
+            obs, actions, rewards, next_obs, dones = corl_sample(columns, rng)
+            log = {}
+            with torch.no_grad():
+                noise = (torch.randn_like(actions) * policy_noise).clamp(-noise_clip, noise_clip)
+                next_actions = (actor_target(next_obs) + noise).clamp(-1.0, 1.0)
+                next_sa = torch.cat([next_obs, next_actions], 1)
+                next_q = torch.min(q1_target(next_sa), q2_target(next_sa))
+                target = rewards + (1 - dones) * gamma * next_q
+            sa = torch.cat([obs, actions], 1)
+            critic_loss = F.mse_loss(q1(sa), target) + F.mse_loss(q2(sa), target)
+            log["critic_loss"] = critic_loss.item()
+            q1_opt.zero_grad()
+            q2_opt.zero_grad()
+            critic_loss.backward()
+            q1_opt.step()
+            q2_opt.step()
+            if step % policy_freq == 0:
+                pi = actor(obs)
+                q = q1(torch.cat([obs, pi], 1))  # q1's weights keep requires_grad, as CORL's
+                actor_loss = -alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(pi, actions)
+                log["actor_loss"] = actor_loss.item()
+                actor_opt.zero_grad()
+                actor_loss.backward()
+                actor_opt.step()
+                polyak(q1_target, q1, tau)
+                polyak(q2_target, q2, tau)
+                polyak(actor_target, actor, tau)
+
+    return run
+
+
+class TwinQ(nn.Module):
+    """CORL's IQL critic: two MLPs in one module (one optimizer), squeezed outputs."""
+
+    def __init__(self):
+        super().__init__()
+        self.q1 = mlp([OBS_DIM + ACT_DIM, *HIDDEN, 1])
+        self.q2 = mlp([OBS_DIM + ACT_DIM, *HIDDEN, 1])
+
+    def both(self, obs, actions):
+        sa = torch.cat([obs, actions], 1)
+        return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
+
+    def forward(self, obs, actions):
+        return torch.min(*self.both(obs, actions))
+
+
+def baseline_iql(columns: list, seed: int, lr=3e-4, gamma=0.99, tau=0.005, expectile=0.7,
+                 beta=3.0, max_weight=100.0, max_steps=1_000_000):  # fmt: skip
+    torch.manual_seed(seed)
+    qf, vf = TwinQ(), mlp([OBS_DIM, *HIDDEN, 1])
+    actor = mlp([OBS_DIM, *HIDDEN, ACT_DIM], nn.Tanh())  # deterministic, max_action 1
+    q_target = copy.deepcopy(qf).requires_grad_(False)
+    q_opt, v_opt, actor_opt = (torch.optim.Adam(m.parameters(), lr=lr) for m in (qf, vf, actor))
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(actor_opt, max_steps)
+    rng = np.random.RandomState(seed)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            obs, actions, rewards, next_obs, dones = corl_sample(columns, rng)
+            log = {}
+            with torch.no_grad():
+                next_v = vf(next_obs).squeeze(-1)
+            with torch.no_grad():  # V: an upper expectile of the target twins' min
+                target_q = q_target(obs, actions)
+            adv = target_q - vf(obs).squeeze(-1)
+            v_loss = torch.mean(torch.abs(expectile - (adv < 0).float()) * adv**2)
+            log["value_loss"] = v_loss.item()
+            v_opt.zero_grad()
+            v_loss.backward()
+            v_opt.step()
+            targets = rewards.squeeze(-1) + (1 - dones.squeeze(-1)) * gamma * next_v.detach()
+            qs = qf.both(obs, actions)
+            q_loss = sum(F.mse_loss(q, targets) for q in qs) / len(qs)
+            log["q_loss"] = q_loss.item()
+            q_opt.zero_grad()
+            q_loss.backward()
+            q_opt.step()
+            polyak(q_target, qf, tau)
+            weights = torch.exp(beta * adv.detach()).clamp(max=max_weight)
+            actor_loss = torch.mean(weights * torch.sum((actor(obs) - actions) ** 2, dim=1))
+            log["actor_loss"] = actor_loss.item()
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            schedule.step()
+
+    return run
+
+
+# CORL's own trainer classes, from the local copies in --corl DIR.
+
+
+def load_corl(directory: str, name: str):
+    """DIR/name.py as module `corl_<name>` (our scripts hold the names td3_bc and iql)."""
+    if directory not in sys.path:
+        sys.path.insert(0, directory)  # for its `from corl_local import ...`
+    spec = importlib.util.spec_from_file_location(f"corl_{name}", Path(directory) / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def corl(algorithm: str, directory: str, columns: list, seed: int):
+    module = load_corl(directory, algorithm)
+    torch.manual_seed(seed)
+    adam = lambda m: torch.optim.Adam(m.parameters(), lr=3e-4)  # noqa: E731
+    if algorithm == "td3_bc":
+        actor = module.Actor(OBS_DIM, ACT_DIM, 1.0)
+        critic_1, critic_2 = module.Critic(OBS_DIM, ACT_DIM), module.Critic(OBS_DIM, ACT_DIM)
+        trainer = module.TD3_BC(max_action=1.0, actor=actor, actor_optimizer=adam(actor),
+                                critic_1=critic_1, critic_1_optimizer=adam(critic_1),
+                                critic_2=critic_2, critic_2_optimizer=adam(critic_2),
+                                discount=0.99, tau=0.005, policy_noise=0.2, noise_clip=0.5,
+                                policy_freq=2, alpha=2.5, device="cpu")  # fmt: skip
+    else:
+        q, v = module.TwinQ(OBS_DIM, ACT_DIM), module.ValueFunction(OBS_DIM)
+        actor = module.DeterministicPolicy(OBS_DIM, ACT_DIM, 1.0, dropout=None)
+        trainer = module.ImplicitQLearning(max_action=1.0, actor=actor,
+                                           actor_optimizer=adam(actor), q_network=q,
+                                           q_optimizer=adam(q), v_network=v, v_optimizer=adam(v),
+                                           iql_tau=0.7, beta=3.0, max_steps=1_000_000,
+                                           discount=0.99, tau=0.005, device="cpu")  # fmt: skip
+    rng = np.random.RandomState(seed)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            trainer.train(corl_sample(columns, rng))
+
+    return run
+
+
+# The matmul floor.
+
+
+def layers(sizes) -> list[int]:
+    """Multiply-adds per sample of each layer's matmul, input to output: in * out."""
+    return [fan_in * fan_out for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)]
+
+
+def td3_bc_flops(batch=BATCH, obs=OBS_DIM, act=ACT_DIM, hidden=HIDDEN, policy_frequency=2):
+    """FLOPs (2 per multiply-add) of one td3_bc_update, its actor's share averaged over
+    `policy_frequency` updates: only the matmuls (elementwise work, Adam, Polyak: not counted).
+    Per layer, a forward and each gradient (weights', input's) are one matmul of in * out
+    multiply-adds per sample; the input's gradient is skipped where the input needs none."""
+    actor, critic = layers([obs, *hidden, act]), layers([obs + act, *hidden, 1])
+    macs = sum(actor)  # target actor forward on s'
+    macs += 2 * sum(critic)  # target twin critics forward on (s', a')
+    macs += 2 * sum(critic)  # twin critics forward on (s, a)
+    macs += 2 * sum(critic)  # their backward: every layer's weight gradient
+    macs += 2 * sum(critic[1:])  # and the input gradients, none at the first layer (s, a data)
+    actor_step = sum(actor)  # every policy_frequency-th update: actor forward on s
+    actor_step += sum(actor)  # actor backward: every layer's weight gradient
+    actor_step += sum(actor[1:])  # and the input gradients, none at the first layer (s)
+    actor_step += sum(critic)  # critic 1 forward on (s, mu(s))
+    actor_step += sum(critic)  # its backward, input gradients only (weights frozen), first layer
+    # included (down to mu(s))
+    return 2 * batch * (macs + actor_step / policy_frequency)
+
+
+def iql_flops(batch=BATCH, obs=OBS_DIM, act=ACT_DIM, hidden=HIDDEN):
+    """FLOPs (2 per multiply-add) of one iql_update's matmuls, counted as td3_bc_flops."""
+    actor, critic, value = (layers([obs, *hidden, act]), layers([obs + act, *hidden, 1]),
+                            layers([obs, *hidden, 1]))  # fmt: skip
+    macs = 2 * sum(critic)  # target twin critics forward on (s, a)
+    macs += 2 * sum(value)  # V forward on s' (the TD target) and on s (the expectile loss)
+    macs += sum(value) + sum(value[1:])  # V backward: weight gradients, input ones but the first
+    macs += 2 * sum(critic)  # twin critics forward on (s, a)
+    macs += 2 * (sum(critic) + sum(critic[1:]))  # their backward, as V's
+    macs += sum(actor)  # actor forward on s
+    macs += sum(actor) + sum(actor[1:])  # actor backward, as V's
+    return 2 * batch * macs
+
+
+def matmul_gflops(count: int, size: int = 256) -> float:
+    """fp32 torch.mm of (size, size) x (size, size), `count` of them, into one output tensor."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    out = torch.empty(size, size)
+    for _ in range(5):
+        torch.mm(a, b, out=out)
+    started = time.perf_counter()
+    for _ in range(count):
+        torch.mm(a, b, out=out)
+    return 2 * size**3 * count / (time.perf_counter() - started) / 1e9
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as file:
+            for line in file:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return torch.cpu.get_capabilities().get("cpu_name") or "unknown CPU"
+
+
+def load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algorithms", nargs="+", default=["td3_bc", "iql"],
+                        choices=["td3_bc", "iql"])  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--updates", type=int, default=200,
+                        help="timed updates per round per implementation")  # fmt: skip
+    parser.add_argument("--warmup-updates", type=int, default=50,
+                        help="untimed updates of each implementation first")  # fmt: skip
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--corl", metavar="DIR",
+                        help="also time CORL's trainers: DIR/td3_bc.py, DIR/iql.py")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0)
+    options = parser.parse_args()
+    if options.rounds < 1 or options.updates < 1 or options.warmup_updates < 0:
+        parser.error("--rounds and --updates must be at least 1, --warmup-updates at least 0")
+    if options.corl and not all(
+        (Path(options.corl) / f).is_file() for f in ("td3_bc.py", "iql.py", "corl_local.py")
+    ):
+        parser.error(f"--corl {options.corl}: needs td3_bc.py, iql.py and corl_local.py there")
+    torch.set_num_threads(options.threads)
+    load_start = load()
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {cpu_name()} "
+          f"({torch.backends.cpu.get_cpu_capability()}), torch {torch.__version__}, "
+          f"{options.threads} thread(s), load {load_start}", flush=True)  # fmt: skip
+
+    data = make_data(options.seed)
+    columns = corl_columns(data)
+    runners = {}  # (algorithm, implementation) -> run(n)
+    for algorithm in options.algorithms:
+        name = NAMES[algorithm]
+        baseline = baseline_td3_bc if algorithm == "td3_bc" else baseline_iql
+        runners[name, "ours"] = ours(algorithm, data, options.seed)
+        runners[name, "baseline (CORL's way)"] = baseline(columns, options.seed)
+        if options.corl:
+            runners[name, "CORL"] = corl(algorithm, options.corl, columns, options.seed)
+    for run in runners.values():  # one-off allocations, the optimizers' state: untimed
+        run(options.warmup_updates)
+
+    speeds = {key: [] for key in runners}
+    gflops = []
+    for round_ in range(options.rounds):
+        order = list(runners) if round_ % 2 == 0 else list(reversed(runners))
+        for key in order:
+            started = time.perf_counter()
+            runners[key](options.updates)
+            speeds[key].append(options.updates / (time.perf_counter() - started))
+        gflops.append(matmul_gflops(options.updates))
+        print(f"round {round_ + 1}: " + ", ".join(
+            f"{a} {i} {v[-1]:.0f}" for (a, i), v in speeds.items()) + "; "
+            f"matmul {gflops[-1]:.1f} GFLOPS", flush=True)  # fmt: skip
+
+    print(f"\n{options.rounds} rounds of {options.updates} updates (after {options.warmup_updates}"
+          f" untimed), batch {BATCH}, {TRANSITIONS:,} random Hopper-shaped transitions; "
+          f"updates/s")  # fmt: skip
+    head = " | ".join(f"round {r + 1}" for r in range(options.rounds))
+    print(f"| algorithm | implementation | {head} | median | ours / this: median [range] |")
+    print("|---|---|" + "---|" * options.rounds + "---|---|")
+    for (algorithm, implementation), values in speeds.items():
+        mine = speeds[algorithm, "ours"]
+        ratios = [a / b for a, b in zip(mine, values, strict=True)]
+        ratio = (
+            "" if implementation == "ours"
+            else f"x{statistics.median(ratios):.2f} [{min(ratios):.2f}, {max(ratios):.2f}]"
+        )  # fmt: skip
+        cells = " | ".join(f"{v:.0f}" for v in values)
+        print(f"| {algorithm} | {implementation} | {cells} | {statistics.median(values):.0f} "
+              f"| {ratio} |")  # fmt: skip
+
+    rate = statistics.median(gflops)
+    print(f"\nmatmul rate: {rate:.1f} GFLOPS fp32, (256, 256) x (256, 256) torch.mm, "
+          f"{options.threads} thread(s), median of the rounds [{min(gflops):.1f}, "
+          f"{max(gflops):.1f}]")  # fmt: skip
+    for algorithm in options.algorithms:
+        name = NAMES[algorithm]
+        flops = td3_bc_flops() if algorithm == "td3_bc" else iql_flops()
+        floor = rate * 1e9 / flops
+        mine = statistics.median(speeds[name, "ours"])
+        print(f"{name}: {flops / 1e6:.1f} MFLOP of matmuls per update of ours; matmul floor "
+              f"{floor:.0f} updates/s; ours {mine:.0f}, {mine / floor:.0%} of it")  # fmt: skip
+    print(f"load average at start {load_start}, at end {load()}")
