@@ -67,7 +67,7 @@ class Args:
     learning_rate: float = 3e-4
     """the learning rate of the Adam optimizer"""
     alpha: float = 2.5
-    """the Q term's weight, lambda = alpha / mean |Q| (0: plain behaviour cloning, BC)"""
+    """the Q term's weight, lambda = alpha / mean |Q| (0: plain behaviour cloning, no critic)"""
     behavior_cloning: bool = True
     """if toggled, the actor's loss has the (mu(s) - a)^2 term; off: offline TD3"""
     gamma: float = 0.99
@@ -268,32 +268,39 @@ def td3_bc_update(
     agent, target_agent, optimizers: dict, batch: dict, step: int, args: Args
 ) -> dict:
     """One critic step on a minibatch of tensors and, every `policy_frequency` steps, one actor
-    step and the targets' Polyak step; returns the losses and the mean Q(s, a) of each critic."""
-    with torch.no_grad():  # the target is a regression label: no gradient flows into it
-        next_actions = smoothed_target_actions(target_agent["actor"], batch["next_obs"], args)
-        # clipped double Q-learning: the smaller critic's value, against overestimation
-        critics = 2 if args.clipped_double_q else 1  # 1: DDPG's one critic
-        next_values = target_agent["critic"](batch["next_obs"], next_actions, critics).min(0).values
-        targets = td_target(batch["rewards"], next_values, batch["terminations"], args.gamma)
-    q_values = agent["critic"](batch["obs"], batch["actions"])
-    qf_losses = ((q_values - targets) ** 2).mean(dim=1)  # each critic's own MSE
-    optimizers["critic"].zero_grad()
-    qf_losses.sum().backward()
-    optimizers["critic"].step()
-    q_means, qf_losses = q_values.detach().mean(dim=1), qf_losses.detach()
-    losses = {"losses/qf1_values": q_means[0], "losses/qf2_values": q_means[1]}
-    losses |= {"losses/qf1_loss": qf_losses[0], "losses/qf2_loss": qf_losses[1]}
-    losses["losses/qf_loss"] = qf_losses.mean()
+    step and the targets' Polyak step; returns the losses and the mean Q(s, a) of each critic.
+    BC (alpha 0) reads no critic, so it trains none: a quarter of the work."""
+    losses = {}
+    if args.alpha:
+        with torch.no_grad():  # the target is a regression label: no gradient flows into it
+            next_actions = smoothed_target_actions(target_agent["actor"], batch["next_obs"], args)
+            # clipped double Q-learning: the smaller critic's value, against overestimation
+            critics = 2 if args.clipped_double_q else 1  # 1: DDPG's one critic
+            next_q = target_agent["critic"](batch["next_obs"], next_actions, critics)
+            targets = td_target(
+                batch["rewards"], next_q.min(0).values, batch["terminations"], args.gamma
+            )
+        q_values = agent["critic"](batch["obs"], batch["actions"])
+        qf_losses = ((q_values - targets) ** 2).mean(dim=1)  # each critic's own MSE
+        optimizers["critic"].zero_grad()
+        qf_losses.sum().backward()
+        optimizers["critic"].step()
+        q_means, qf_losses = q_values.detach().mean(dim=1), qf_losses.detach()
+        losses = {"losses/qf1_values": q_means[0], "losses/qf2_values": q_means[1]}
+        losses |= {"losses/qf1_loss": qf_losses[0], "losses/qf2_loss": qf_losses[1]}
+        losses["losses/qf_loss"] = qf_losses.mean()
     if step % args.policy_frequency:  # delayed: the actor climbs a critic that has settled
         return losses
-    agent["critic"].requires_grad_(False)  # the actor's loss moves the actor alone
-    actions = agent["actor"](batch["obs"])
-    q_values = agent["critic"](batch["obs"], actions, 1)[0]
+    actions, q_values = agent["actor"](batch["obs"]), None
+    if args.alpha:
+        agent["critic"].requires_grad_(False)  # the actor's loss moves the actor alone
+        q_values = agent["critic"](batch["obs"], actions, 1)[0]
     actor_loss, bc_loss = td3_bc_actor_loss(q_values, actions, batch["actions"], args)
     optimizers["actor"].zero_grad()
     actor_loss.backward()
     optimizers["actor"].step()
-    agent["critic"].requires_grad_(True)
+    if args.alpha:
+        agent["critic"].requires_grad_(True)
     losses["losses/actor_loss"], losses["losses/bc_loss"] = actor_loss.detach(), bc_loss
     update_target(target_agent, agent, args.tau)
     return losses
@@ -376,6 +383,8 @@ if __name__ == "__main__":
             "critic": TwinCritic(obs_space, action_space, args.hidden_sizes),
         }
     ).to(device)
+    if not args.alpha:  # BC reads no critic: it has none (agent.pt reloads with --alpha 0)
+        del agent["critic"]
     if args.load_model is not None:
         try:  # weights_only: unpickling arbitrary objects could run arbitrary code
             state = torch.load(args.load_model, map_location=device, weights_only=True)
@@ -416,6 +425,8 @@ if __name__ == "__main__":
             return (
                 agent["critic"](agent["normalizer"](obs), actions).min(dim=0).values.cpu().numpy()
             )
+
+    q_value = q_value if args.alpha else None  # BC has no critic to judge
 
     # A re-evaluation of a saved model is no training run: CleanRL's "-eval" suffix says so.
     suffix, unix_time = "-eval" if args.load_model is not None else "", int(time.time())
@@ -505,6 +516,7 @@ if __name__ == "__main__":
         optimizers = {
             name: torch.optim.Adam(agent[name].parameters(), lr=args.learning_rate, fused=True)
             for name in ("actor", "critic")
+            if name in agent
         }
         losses, reported_progress = {}, 0.0
         started = last_print = time.perf_counter()
@@ -541,11 +553,14 @@ if __name__ == "__main__":
                     greedy_text = (
                         f" greedy_return={greedy['mean_return']:.2f}" if evaluate_now else ""
                     )
+                    loss_text = "".join(
+                        f" {tag[7:]}={losses[tag].item():.4f}"
+                        for tag in ("losses/qf_loss", "losses/bc_loss")
+                        if tag in losses
+                    )
                     print(
-                        f"[{100 * progress:3.0f}%] global_step={global_step} "
-                        f"qf_loss={losses['losses/qf_loss'].item():.3f} "
-                        f"bc_loss={losses.get('losses/bc_loss', math.nan):.4f}{greedy_text} "
-                        f"SPS={sps}"
+                        f"[{100 * progress:3.0f}%] global_step={global_step}{loss_text}"
+                        f"{greedy_text} SPS={sps}"
                     )
                 write_scalars()
                 started = time.perf_counter()
