@@ -41,6 +41,10 @@ class Args:
     """draw only the points up to this env step (default: all of them)"""
     ylabel: str = "episode return"
     """the y axis's label"""
+    xlabel: str = "environment steps"
+    """the x axis's label (the offline scripts' steps are updates)"""
+    reference: Annotated[tuple[str, ...], tyro.conf.arg(metavar="NAME=VALUE ...")] = ()
+    """horizontal reference lines, e.g. a dataset's mean episode return"""
     out: str = "learning_curves.png"
     """the PNG written"""
     seed: int = 1
@@ -114,7 +118,17 @@ if __name__ == "__main__":
             f"{label}: {tag}, {len(curves)} run{'s' * (len(curves) > 1)}, steps up to {last_step:,}"
             + ("" if final is None else f", last point {final:.1f}")
         )
-    ax.set_xlabel("environment steps")
+    for item in args.reference:
+        name, _, value = item.rpartition("=")
+        try:
+            ax.axhline(float(value), color="black", lw=0.8, ls=":")
+        except ValueError:
+            name = ""
+        if not name:
+            raise SystemExit(f"error: --reference {item!r}: expected NAME=VALUE")
+        ax.annotate(name, (0, float(value)), xycoords=("axes fraction", "data"), fontsize=7,
+                    xytext=(3, 2), textcoords="offset points")  # fmt: skip
+    ax.set_xlabel(args.xlabel)
     ax.set_ylabel(args.ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")

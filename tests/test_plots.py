@@ -140,3 +140,16 @@ def test_conditioning_mistakes_are_one_error_line(argv, message, tmp_path):
     result = run_in_process(CONDITIONING, *argv, "--out", str(tmp_path / "x.png"), check=False)
     assert result.returncode == 1
     assert result.stderr.startswith(message) and result.stderr.count("\n") == 1
+
+
+def test_learning_curves_take_reference_lines_and_refuse_a_bad_one(runs, tmp_path):
+    out = tmp_path / "curves.png"
+    good = run_in_process(CURVES, str(runs / "ours"), "--reference", "data mean=42.5",
+                          "--xlabel", "updates", "--out", str(out), check=False)  # fmt: skip
+    assert good.returncode == 0, good.stderr
+    assert out.stat().st_size > 0
+    bad = run_in_process(CURVES, str(runs / "ours"), "--reference", "mean:42",
+                         "--out", str(tmp_path / "bad.png"), check=False)  # fmt: skip
+    assert bad.returncode == 1
+    assert bad.stderr.strip() == "error: --reference 'mean:42': expected NAME=VALUE"
+    assert not (tmp_path / "bad.png").exists()
