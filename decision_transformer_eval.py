@@ -711,26 +711,6 @@ def plot_returns(dataset_returns, marks, path):
     return fig
 
 
-@contextlib.contextmanager
-def signals_held():
-    """SIGINT and SIGTERM that come inside the block wait for its end, then act as they would
-    have: raised inside TensorBoard's queue, they can break or hang its writer thread. (Blocked
-    with pthread_sigmask, they would not wait: from torch's import on another thread is there
-    to take them, and Python raises them in the main thread all the same.)"""
-    caught = []
-    handlers = {
-        sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
-        for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
-    if caught:
-        signal.raise_signal(caught[0])  # to the handler it was meant for
-
-
 def no_space_left(path, error, needed_bytes):
     """The one line for a full disk, worded as the algorithm scripts' write_error: the file,
     the error, the space it needs (about) and the space free on its device."""
@@ -756,14 +736,14 @@ def is_disk_full(error):
 
 
 def held_writes(writer, space_needed):
-    """Every write of `writer` holds SIGINT and SIGTERM (see signals_held), and a full disk in
+    """Every write of `writer` holds SIGINT and SIGTERM (see envs.signals_held), and a full disk in
     it is one line naming the event file. TensorBoard writes in a thread: its error comes back
     at the writer's next call (so flush before close)."""
     (event_file,) = glob.glob(os.path.join(writer.log_dir, "events.out.tfevents.*"))
 
     def held(method):
         def write(*args, **kwargs):
-            with signals_held():
+            with envs.signals_held():
                 try:
                     return method(*args, **kwargs)
                 except OSError as error:

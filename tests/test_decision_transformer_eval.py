@@ -48,7 +48,6 @@ from decision_transformer_eval import (
     returns_to_go,
     rollout,
     select_trajectories,
-    signals_held,
     state_stats,
     trajectory_inputs,
 )
@@ -701,8 +700,8 @@ def test_an_interrupt_keeps_the_logs_and_says_where(local, tmp_path, sig):
     assert "open_loop/best_mae" in scalars and "open_loop/seconds" in scalars
 
 
-@pytest.mark.parametrize("held", [envs.signals_held, signals_held], ids=["envs", "eval"])
-def test_a_signal_another_thread_takes_waits_for_the_end_of_the_block(held):
+def test_a_signal_another_thread_takes_waits_for_the_end_of_the_block():
+    held = envs.signals_held
     """A SIGINT sent to the process inside signals_held is raised after the block. From torch's
     import on, the kernel can give it to another thread (blocked with pthread_sigmask in this
     one, it went there, and Python raised it here inside the block all the same)."""
