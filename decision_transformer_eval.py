@@ -984,7 +984,7 @@ if __name__ == "__main__":
     marks = {"best": returns[best], "low": returns[low]}
     if args.closed_loop:
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
-        envs = make_envs(
+        eval_envs = make_envs(
             args.env_id, args.episodes, args.max_episode_steps, video_dir, args.video_episodes
         )
         for k, target in enumerate(args.target_return):
@@ -992,7 +992,7 @@ if __name__ == "__main__":
             start = time.perf_counter()
             out = rollout(
                 model,
-                envs,
+                eval_envs,
                 target,
                 state_mean,
                 state_std,
@@ -1034,11 +1034,11 @@ if __name__ == "__main__":
                     closed_loop_seconds=seconds,
                 )
                 if args.capture_video:
-                    videos = finish_videos(envs)
+                    videos = finish_videos(eval_envs)
                     # TensorBoard gets a light copy, the MP4 files keep everything: GIF players
                     # slow frames shorter than 20 ms (Hopper renders at 125 fps) to 100 ms, and
                     # a 1,000-step episode at 480 x 480 would add about 50 MB to the event file.
-                    fps = envs.metadata.get("render_fps", 30)
+                    fps = eval_envs.metadata.get("render_fps", 30)
                     stride = math.ceil(fps / TENSORBOARD_VIDEO_FPS)
                     for episode, path in enumerate(videos):
                         frames = iio.imread(path)[::stride, ::2, ::2]
@@ -1048,7 +1048,7 @@ if __name__ == "__main__":
                             {"eval/video": [wandb.Video(path, format="mp4") for path in videos]}
                         )
                     print(f"{len(videos)} videos of target {target:.0f} in {video_dir}")
-        envs.close()
+        eval_envs.close()
 
     stage = "the returns plot"
     fig = plot_returns(returns, marks, os.path.join(run_dir, "dataset_returns.png"))
