@@ -63,6 +63,24 @@ def run_in_process(script: str, *args: str, check: bool = True) -> subprocess.Co
     return result
 
 
+def run_tracked_in_process(
+    script: str, *args: str, check: bool = True
+) -> subprocess.CompletedProcess:
+    """`run_in_process` for a `--track` run, then what W&B leaves in a process undone, as the
+    end of the script's own process would drop it: its patch of TensorBoard's writer (which
+    would send every later writer's events to W&B), its service and threads, and its hooks
+    on sys.exit and sys.excepthook. W&B offline (WANDB_MODE=offline) or refused: no network."""
+    import wandb
+
+    hooks = sys.exit, sys.excepthook
+    try:
+        return run_in_process(script, *args, check=check)
+    finally:
+        wandb.tensorboard.unpatch()
+        wandb.teardown()
+        sys.exit, sys.excepthook = hooks
+
+
 def parse_summary(stdout: str) -> dict:
     """The last printed line, `summary key=value ...`, as a dict of floats (run_dir a str)."""
     last = stdout.strip().splitlines()[-1]

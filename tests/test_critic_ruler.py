@@ -136,7 +136,8 @@ def test_the_continuous_critics_log_their_estimate_beside_the_true_value(name, t
 
 def test_no_true_value_no_ruler(tmp_path):
     # Pendulum never ends before its 200-step limit: no step's value is told, none is logged.
-    flags = [*FLAGS[2:], "--env-id", "Pendulum-v1", "--runs-dir", str(tmp_path)]
+    flags = [*FLAGS[2:], "--env-id", "Pendulum-v1", "--interval-eval-episodes", "1",
+             "--runs-dir", str(tmp_path)]  # fmt: skip
     result = run_in_process("td3_continuous_action.py", *flags)
     scalars = read_scalars(result.summary["run_dir"])
     assert not [tag for tag in scalars if tag.endswith(("q_estimate", "q_true"))]
@@ -145,7 +146,7 @@ def test_no_true_value_no_ruler(tmp_path):
 
 def test_dqn_on_windygrid_is_judged_exactly(tmp_path):
     flags = ["--total-timesteps", "1200", "--learning-starts", "300", "--eval-interval", "600",
-             "--save-model", "--runs-dir", str(tmp_path)]  # fmt: skip
+             "--eval-episodes", "2", "--save-model", "--runs-dir", str(tmp_path)]  # fmt: skip
     result = run_in_process("dqn.py", *flags)
     scalars = read_scalars(result.summary["run_dir"])
     assert [step // 600 for step, _ in scalars["charts/q_true"]] == [1, 2]

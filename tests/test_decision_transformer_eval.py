@@ -19,8 +19,15 @@ import numpy as np
 import pytest
 import torch
 import tyro
+from huggingface_hub import constants as hub_constants
 from matplotlib.figure import Figure
-from scripttools import ROOT, assert_user_error, read_scalars, run_in_process, run_script
+from scripttools import (
+    ROOT,
+    assert_user_error,
+    read_scalars,
+    run_in_process,
+    run_tracked_in_process,
+)
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
 from transformers.utils import logging as transformers_logging
@@ -466,10 +473,17 @@ def test_plots_written(tmp_path):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_offline_with_empty_cache_is_one_clear_error(tmp_path, monkeypatch):
+def hub_offline(monkeypatch):
+    """HF_HUB_OFFLINE=1, as a fresh process reads it: huggingface_hub reads its environment
+    once, at its import, so in this process its constant is set too."""
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(hub_constants, "HF_HUB_OFFLINE", True)
+
+
+def test_offline_with_empty_cache_is_one_clear_error(tmp_path, monkeypatch):
+    hub_offline(monkeypatch)
     cache = str(tmp_path / "cache")
-    result = run_script(SCRIPT, "--cache-dir", cache, check=False)
+    result = run_in_process(SCRIPT, "--cache-dir", cache, check=False)
     assert_user_error(
         result, f"could not load model '{HUB_MODEL}'", "HF_HUB_OFFLINE", cache, "--model FOLDER"
     )
@@ -478,10 +492,16 @@ def test_offline_with_empty_cache_is_one_clear_error(tmp_path, monkeypatch):
 def test_unreachable_hub_is_one_clear_error(local, tmp_path, monkeypatch):
     # Nothing listens on port 9. The one probe request is refused at once and names the reason;
     # without it the Hub client would retry with backoff for about 20 s, logging each retry.
-    monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
+    # HF_ENDPOINT as a fresh process reads it, at huggingface_hub's import: in its constants.
+    endpoint = "http://127.0.0.1:9"
+    monkeypatch.setenv("HF_ENDPOINT", endpoint)
+    monkeypatch.setattr(hub_constants, "ENDPOINT", endpoint)
+    template = endpoint + "/{repo_id}/resolve/{revision}/{filename}"
+    monkeypatch.setattr(hub_constants, "HUGGINGFACE_CO_URL_TEMPLATE", template)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.setattr(hub_constants, "HF_HUB_OFFLINE", False)
     cache = str(tmp_path / "cache")
-    result = run_script(SCRIPT, "--model", local["model"], "--cache-dir", cache, check=False)
+    result = run_in_process(SCRIPT, "--model", local["model"], "--cache-dir", cache, check=False)
     assert_user_error(
         result, "could not fetch 'data/hopper-medium-v2.pkl'", "ConnectError", "--dataset FILE.pkl"
     )
@@ -506,8 +526,8 @@ def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
     model_dir = local["root"] / "model"
     fill_hub_cache(cache, "model", HUB_MODEL, {p.name: p for p in model_dir.iterdir()})
     fill_hub_cache(cache, "dataset", HUB_DATASET[0], {HUB_DATASET[1]: local["dataset"]})
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    result = run_script(
+    hub_offline(monkeypatch)
+    result = run_in_process(
         SCRIPT,
         *("--cache-dir", str(cache), "--runs-dir", str(tmp_path / "runs")),
         *("--all-trajectories", "--closed-loop", "--episodes", "2", "--max-episode-steps", "30"),
@@ -589,14 +609,15 @@ def wandb_history(path, key: str) -> list[float]:
 
 
 def test_capture_video_and_track_change_no_logged_number(local, tmp_path, monkeypatch):
+    # Episodes of 4 steps: a 480x480 frame rendered in software takes about 0.1 s.
     flags = [
         *("--model", local["model"], "--dataset", local["dataset"], "--seed", "3"),
-        *("--closed-loop", "--episodes", "3", "--max-episode-steps", "12"),
+        *("--closed-loop", "--episodes", "3", "--max-episode-steps", "4"),
         *("--target-return", "3600", "1800"),
     ]
-    plain = run_script(SCRIPT, *flags, "--runs-dir", str(tmp_path / "plain"))
+    plain = run_in_process(SCRIPT, *flags, "--runs-dir", str(tmp_path / "plain"))
     monkeypatch.setenv("WANDB_MODE", "offline")  # no network here: written for a later sync
-    recorded = run_script(
+    recorded = run_tracked_in_process(
         SCRIPT, *flags, "--capture-video", "--video-episodes", "2", "--track",
         "--runs-dir", str(tmp_path / "recorded"),
     )  # fmt: skip
@@ -648,12 +669,9 @@ def test_capture_video_and_track_missing_pieces_are_one_line(tmp_path, monkeypat
     monkeypatch.setitem(sys.modules, "moviepy", None)  # as if not installed
     with pytest.raises(SystemExit, match="^error: --capture-video needs moviepy"):
         check_can_record()
-    fake = tmp_path / "no_wandb"
-    fake.mkdir()
-    (fake / "wandb.py").write_text("raise ImportError('No module named wandb')\n")
-    monkeypatch.setenv("PYTHONPATH", str(fake))
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
     runs = tmp_path / "runs"
-    result = run_script(SCRIPT, "--track", "--runs-dir", str(runs), check=False)
+    result = run_in_process(SCRIPT, "--track", "--runs-dir", str(runs), check=False)
     assert_user_error(result, "--track needs wandb", "pip install wandb")
     assert not runs.exists()
 
@@ -661,7 +679,7 @@ def test_capture_video_and_track_missing_pieces_are_one_line(tmp_path, monkeypat
 def test_a_failed_wandb_start_leaves_no_run_folder(local, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "no-such-mode")  # W&B refuses its settings at wandb.init
     runs = tmp_path / "runs"
-    result = run_script(
+    result = run_tracked_in_process(
         SCRIPT, *("--model", local["model"], "--dataset", local["dataset"]),
         *("--track", "--runs-dir", str(runs)), check=False,
     )  # fmt: skip

@@ -23,7 +23,7 @@ from scripttools import (
     interrupt_script,
     read_scalars,
     run_in_process,
-    run_script,
+    run_tracked_in_process,
     wandb_history,
 )
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -409,7 +409,7 @@ def test_bad_arguments_are_one_error_line(argv, message):
 
 def test_an_interrupt_keeps_the_logs_and_the_model(trained, tmp_path, sig=signal.SIGTERM):
     args = ["--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY, *TINY_EVAL]
-    result = interrupt_script(SCRIPT, *args, "--total-updates", "2000", sig=sig, wait_for="[")
+    result = interrupt_script(SCRIPT, *args, "--total-updates", "1000", sig=sig, wait_for="[")
     assert result.returncode == 130, result.stderr
     (run_dir,) = tmp_path.iterdir()
     assert result.stderr.strip() == (
@@ -443,17 +443,14 @@ def test_missing_wandb_or_moviepy_is_one_line_before_any_run(trained, tmp_path, 
     assert not runs.exists()
 
 
-def test_track_and_capture_video_log_the_run_once(trained, tmp_path):
-    # a subprocess: wandb patches TensorBoard's writer for the rest of the process
-    os.environ["WANDB_MODE"] = "offline"
-    try:
-        result = run_script(
-            SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY,
-            *TINY_EVAL, "--total-updates", "20", "--track", "--capture-video",
-            "--video-episodes", "1",
-        )  # fmt: skip
-    finally:
-        del os.environ["WANDB_MODE"]
+def test_track_and_capture_video_log_the_run_once(trained, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    result = run_tracked_in_process(
+        SCRIPT, "--dataset", trained["dataset"], "--runs-dir", str(tmp_path), *TINY,
+        "--eval-episodes", "2", "--warmup-updates", "10", "--total-updates", "20",
+        "--track", "--capture-video", "--video-episodes", "1",
+        "--max-episode-steps", "5",  # a 480x480 frame rendered in software takes 0.1 s
+    )  # fmt: skip
     run_dir = Path(result.summary["run_dir"])
     assert len(list(tmp_path.rglob("*tfevents*"))) == 1
     (offline,) = (run_dir / "wandb").glob("offline-*")

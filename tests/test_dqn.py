@@ -330,17 +330,18 @@ def test_a_bad_flag_is_one_line_from_the_command_line_too(tmp_path):
 
 
 def test_a_kill_stops_the_run_and_keeps_its_logs(tmp_path):
-    # the first tenth ends with the episode past 5,000 steps (episodes last at most 200): "[ 10%]"
+    # the first tenth ends with the episode past 500 steps (episodes last at most 200, so its
+    # line reads "[ 10%]" to "[ 14%]")
     result = interrupt_script(
-        "dqn.py", "--total-timesteps", "50000", "--learning-starts", "200", "--runs-dir",
-        str(tmp_path), sig=signal.SIGTERM, wait_for="[ 10%]",
+        "dqn.py", "--total-timesteps", "5000", "--learning-starts", "200", "--runs-dir",
+        str(tmp_path), sig=signal.SIGTERM, wait_for="[ 1",
     )  # fmt: skip
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith("interrupted at global_step=") and "keeps the logs" in line
     (run_dir,) = tmp_path.iterdir()
     scalars = read_scalars(run_dir)
-    assert scalars["charts/episodic_return"][-1][0] >= 5_000  # past the first tenth
+    assert scalars["charts/episodic_return"][-1][0] >= 500  # past the first tenth
     assert "eval/episodic_return" not in scalars  # it stopped before the evaluation
 
 

@@ -48,7 +48,13 @@ def event_file(run_dir: Path) -> Path:
 
 
 def run_cli(*args):
+    """The CLI as a user runs it: a process of its own (it draws its plots in forked workers)."""
     return run_script("eval_stats.py", *map(str, args), check=False)
+
+
+def cli_in_process(*args):
+    """The CLI in this process (no interpreter start-up): returncode, stdout, stderr."""
+    return run_in_process("eval_stats.py", *map(str, args), check=False)
 
 
 def reference_metrics(matrix: np.ndarray, gamma: float) -> np.ndarray:
@@ -622,9 +628,10 @@ def test_cli_csv_table_and_plots(cli_run):
 
 
 def test_cli_errors_are_one_clear_line(tmp_path):
-    assert_user_error(run_cli(tmp_path / "missing"), "does not exist", str(tmp_path / "missing"))
+    missing = cli_in_process(tmp_path / "missing")
+    assert_user_error(missing, "does not exist", str(tmp_path / "missing"))
     write_run(tmp_path / "runs", "CartPole-v1", "untagged", 0)
-    result = run_cli(tmp_path / "runs")  # every run skipped: the reasons on stdout, the error
+    result = cli_in_process(tmp_path / "runs")  # every run skipped: reasons on stdout, the error
     assert_user_error(result, "none of the 1 run folders has a score")
     assert "untagged__0" in result.stdout and "no eval/episodic_return" in result.stdout
     assert not (tmp_path / "runs" / "_stats").exists()  # nothing written on an error
@@ -652,7 +659,7 @@ def test_cli_bad_inputs_table(tmp_path):
         ([tmp_path / "empty.csv"], "empty.csv: no rows"),
     ]
     for args, message in cases:
-        assert_user_error(run_cli(*args, "--no-plots", "--reps", 10), message)
+        assert_user_error(cli_in_process(*args, "--no-plots", "--reps", 10), message)
 
 
 def test_help_reads_well():
@@ -772,11 +779,6 @@ def test_seed_range_edges_and_last_n_means_last_n():
     assert es.resolve_score("auto", 5) == ("last-n", 5)  # --last-n 5 alone: --score last-n
     assert es.resolve_score("last-n", 5) == ("last-n", 5)
     es.validate(es.Args(last_n=5, score="last-n"))
-
-
-def cli_in_process(*args):
-    """The CLI in this process (no interpreter start-up): returncode, stdout, stderr."""
-    return run_in_process("eval_stats.py", *map(str, args), check=False)
 
 
 def test_cli_last_n_alone_scores_the_last_n_values(tmp_path):
@@ -965,7 +967,8 @@ def test_stable_baselines3_runs_score_their_final_evaluation(tmp_path):
         logged[seed + 1] = evaluation.last_mean_reward  # SB3 counts runs PPO_1, PPO_2, ...
         assert len(evaluation.evaluations_results) == 3  # the score must pick the last
     torch.set_num_threads(threads)
-    result = run_cli(tmp_path / "sb3_logs", "--tag", "eval/mean_reward", "--reps", 200)
+    result = cli_in_process(tmp_path / "sb3_logs", "--tag", "eval/mean_reward", "--reps", 200,
+                            "--no-plots")  # fmt: skip
     assert result.returncode == 0, result.stderr
     with open(tmp_path / "sb3_logs" / "_stats" / "scores.csv") as file:
         rows = list(csv.DictReader(file))

@@ -23,20 +23,16 @@ OFF_POLICY = ["dqn", "ddpg_continuous_action", "td3_continuous_action",
 PENDULUM_OFF_POLICY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400",
                        "--learning-starts", "100", "--batch-size", "16", "--buffer-size", "1000",
                        "--hidden-sizes", "8", "8"]  # fmt: skip
+# one epoch of a small network: nothing here has to be learnt
+PENDULUM_PPO = ["--env-id", "Pendulum-v1", "--total-timesteps", "800", "--num-steps", "400",
+                "--update-epochs", "1", "--hidden-size", "8"]  # fmt: skip
 TINY = {
     "qlearning_tabular": ["--total-episodes", "200"],
     "dqn": ["--total-timesteps", "1000", "--learning-starts", "200"],
     "reinforce": ["--total-episodes", "60"],
     "a2c": ["--total-episodes", "60"],
     "ppo": ["--total-episodes", "60"],
-    "ppo_continuous_action": [
-        "--env-id",
-        "Pendulum-v1",
-        "--total-timesteps",
-        "800",
-        "--num-steps",
-        "400",
-    ],  # fmt: skip
+    "ppo_continuous_action": PENDULUM_PPO,
     "ddpg_continuous_action": PENDULUM_OFF_POLICY,
     "td3_continuous_action": PENDULUM_OFF_POLICY,
     "sac_continuous_action": PENDULUM_OFF_POLICY,
@@ -77,7 +73,8 @@ def run(name: str, *flags: str, check: bool = True):
 @pytest.mark.parametrize("name", ALL)
 def test_the_final_evaluation_is_the_same_with_or_without_evaluations_before_it(name, tmp_path):
     plain = run(name, "--runs-dir", str(tmp_path / "plain"))
-    interval = run(name, "--eval-interval", INTERVAL[name], "--runs-dir", str(tmp_path / "evals"))
+    interval = run(name, "--eval-interval", INTERVAL[name], "--interval-eval-episodes", "2",
+                   "--runs-dir", str(tmp_path / "evals"))  # fmt: skip
     logs = [read_scalars(result.summary["run_dir"]) for result in (plain, interval)]
     assert len(logs[1]["charts/greedy_return"]) >= 2  # evaluations came before the last
     assert logs[0]["eval/episodic_return"] == logs[1]["eval/episodic_return"]

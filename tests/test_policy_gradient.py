@@ -553,16 +553,16 @@ def test_a_killed_run_keeps_its_scalars(tmp_path):
 def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
     # a real process: the signal reaches it once the first tenth's progress line is out
     result = interrupt_script(
-        "reinforce.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path),
+        "reinforce.py", "--total-episodes", "5000", "--runs-dir", str(tmp_path),
         sig=signal.SIGINT, wait_for="[ 10%]",
     )  # fmt: skip
-    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=2000 global_step=")
+    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=500 global_step=")
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     (run_dir,) = tmp_path.iterdir()
     assert line.startswith("interrupted at global_step=") and f"{run_dir} keeps the logs" in line
     scalars = read_scalars(run_dir)
-    assert len(scalars["charts/episodic_return"]) >= 2000 and scalars["losses/policy_loss"]
+    assert len(scalars["charts/episodic_return"]) >= 500 and scalars["losses/policy_loss"]
     assert "summary" not in result.stdout
 
 

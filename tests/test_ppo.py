@@ -334,16 +334,16 @@ def test_a_minibatch_of_one_sample_is_one_clear_line_not_a_silent_zero_gradient(
 
 def test_ctrl_c_keeps_the_logs_and_exits_130(tmp_path):
     result = interrupt_script(
-        "ppo.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path), sig=signal.SIGINT,
+        "ppo.py", "--total-episodes", "5000", "--runs-dir", str(tmp_path), sig=signal.SIGINT,
         wait_for="[ 10%]",
     )  # fmt: skip
-    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=2000 global_step=")
+    assert result.stdout.splitlines()[-1].startswith("[ 10%] episode=500 global_step=")
     assert result.returncode == 130 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     (run_dir,) = tmp_path.iterdir()
     assert line.startswith("interrupted at global_step=") and f"{run_dir} keeps the logs" in line
     scalars = read_scalars(run_dir)
-    assert len(scalars["charts/episodic_return"]) >= 2000 and scalars["losses/approx_kl"]
+    assert len(scalars["charts/episodic_return"]) >= 500 and scalars["losses/approx_kl"]
 
 
 def test_a_long_evaluation_prints_its_progress_and_a_kill_while_saving_leaves_no_part(

@@ -15,6 +15,10 @@ from scripttools import assert_user_error, fill_disk_after, read_scalars, run_in
 import ppo
 import ppo_continuous_action as pca
 
+# Where nothing has to be learnt: one epoch of a small network (the default, ten epochs of 64
+# units, makes most of a small run's time).
+SMALL = ["--update-epochs", "1", "--hidden-size", "8"]
+
 
 def test_gaussian_log_prob_and_entropy_match_torch_distributions():
     torch.manual_seed(0)
@@ -83,7 +87,8 @@ def test_actions_are_sampled_unclipped_and_stepped_clipped():
 def small_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
     flags = ["--env-id", "InvertedPendulum-v5", "--total-timesteps", "3000", "--num-steps",
-             "500", "--eval-episodes", "3", "--seed", "2", "--runs-dir", str(runs)]  # fmt: skip
+             "500", *SMALL, "--eval-episodes", "3", "--seed", "2", "--runs-dir",
+             str(runs)]  # fmt: skip
     trained = run_in_process("ppo_continuous_action.py", *flags, "--save-model")
     model = os.path.join(trained.summary["run_dir"], "agent.pt")
     reloaded = run_in_process("ppo_continuous_action.py", *flags, "--load-model", model)
@@ -101,7 +106,8 @@ def test_script_end_to_end(small_run):
     for tag in [*(f"losses/{name}" for name in losses), "charts/learning_rate"]:
         assert scalars[tag], tag
     evals = [v for _, v in scalars["eval/episodic_return"]]
-    assert len(evals) == 3 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
+    assert len(evals) == 3  # and their mean is the summary's, which prints 4 decimals
+    assert np.mean(evals) == pytest.approx(summary["eval_mean_return"], abs=1e-4)
 
 
 def test_the_saved_model_holds_the_normalisation_and_evaluates_to_the_same_return(small_run):
@@ -116,7 +122,7 @@ def test_the_saved_model_holds_the_normalisation_and_evaluates_to_the_same_retur
 
 def test_pendulum_runs_and_the_same_seed_gives_the_same_numbers(tmp_path):
     flags = ["--env-id", "Pendulum-v1", "--total-timesteps", "1000", "--num-steps", "400",
-             "--eval-episodes", "2", "--runs-dir", str(tmp_path)]  # fmt: skip
+             *SMALL, "--eval-episodes", "2", "--runs-dir", str(tmp_path)]  # fmt: skip
     first, second = (run_in_process("ppo_continuous_action.py", *flags) for _ in range(2))
     logs = [read_scalars(r.summary["run_dir"]) for r in (first, second)]
     for tag in ["charts/episodic_return", "losses/policy_loss", "losses/approx_kl"]:
@@ -193,7 +199,7 @@ def test_a_dataset_on_a_full_disk_is_one_line_saying_what_it_needs(tmp_path, mon
     path = tmp_path / "data.pkl"
     result = run_in_process(
         "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "1000",
-        "--num-steps", "400", "--eval-episodes", "2", "--save-dataset", str(path),
+        "--num-steps", "400", *SMALL, "--eval-episodes", "2", "--save-dataset", str(path),
         "--runs-dir", str(tmp_path / "runs"), check=False,
     )  # fmt: skip
     assert_user_error(result, f"cannot write {path}: No space left on device (it needs 0.")
@@ -208,7 +214,7 @@ def test_a_full_disk_where_the_logs_go_still_saves_the_dataset(tmp_path, monkeyp
     path = tmp_path / "data.pkl"
     result = run_in_process(
         "ppo_continuous_action.py", "--env-id", "Pendulum-v1", "--total-timesteps", "3000",
-        "--num-steps", "200", "--eval-episodes", "2", "--save-dataset", str(path),
+        "--num-steps", "200", *SMALL, "--eval-episodes", "2", "--save-dataset", str(path),
         "--runs-dir", str(tmp_path / "runs"), check=False,
     )  # fmt: skip
     assert result.returncode == 1 and "Traceback" not in result.stderr

@@ -281,7 +281,7 @@ def test_the_step_budget_ends_the_run_mid_episode_and_the_interval_evaluations_f
 
 def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     result = interrupt_script(
-        "qlearning_tabular.py", "--total-episodes", "50000", "--runs-dir", str(tmp_path),
+        "qlearning_tabular.py", "--total-episodes", "20000", "--runs-dir", str(tmp_path),
         sig=signal.SIGINT, wait_for="[ 10%]",
     )  # fmt: skip
     assert result.returncode == 130
@@ -291,7 +291,7 @@ def test_ctrl_c_stops_keeps_the_logs_and_exits_130(tmp_path):
     (run_dir,) = tmp_path.iterdir()
     assert str(run_dir) in line
     returns = read_scalars(run_dir)["charts/episodic_return"]
-    assert len(returns) >= 5_000  # all the episodes of the first tenth of the run, and more
+    assert len(returns) >= 2_000  # all the episodes of the first tenth of the run, and more
 
 
 def test_a_kill_while_the_table_is_saved_leaves_no_part_of_it(tmp_path, monkeypatch):

@@ -29,6 +29,8 @@ ACTIONS = gym.spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0],
 TINY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400", "--learning-starts", "100",
         "--batch-size", "16", "--buffer-size", "1000", "--hidden-sizes", "8", "8",
         "--eval-episodes", "2"]  # fmt: skip
+# evaluations at steps 200 and 400, of one episode each (the final one has --eval-episodes)
+INTERVAL = ["--eval-interval", "200", "--interval-eval-episodes", "1"]
 
 
 def test_the_squashed_gaussian_log_prob_is_torch_distributions():
@@ -131,7 +133,7 @@ def test_actor_rounds_every_policy_frequency_steps_targets_every_target_network_
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    flags = [*TINY, "--eval-interval", "200", "--save-model", "--runs-dir", str(runs)]
+    flags = [*TINY, *INTERVAL, "--save-model", "--runs-dir", str(runs)]
     trained = run_in_process("sac_continuous_action.py", *flags)
     model = os.path.join(trained.summary["run_dir"], "agent.pt")
     reloaded = run_in_process("sac_continuous_action.py", *TINY, "--load-model", model,
@@ -164,7 +166,7 @@ def test_the_saved_actor_and_critics_evaluate_again_to_the_same_return(small_run
 
 def test_the_same_seed_gives_the_same_numbers_and_a_fixed_alpha_stays(small_run, tmp_path):
     trained, _ = small_run
-    again = run_in_process("sac_continuous_action.py", *TINY, "--eval-interval", "200",
+    again = run_in_process("sac_continuous_action.py", *TINY, *INTERVAL,
                            "--runs-dir", str(tmp_path))  # fmt: skip
     logs = [read_scalars(r.summary["run_dir"]) for r in (trained, again)]
     for tag in ["charts/episodic_return", "losses/qf1_loss", "losses/alpha"]:

@@ -37,6 +37,8 @@ ACTIONS = gym.spaces.Box(
 TINY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400", "--learning-starts", "100",
         "--batch-size", "16", "--buffer-size", "1000", "--hidden-sizes", "8", "8",
         "--eval-episodes", "2"]  # fmt: skip
+# evaluations at steps 200 and 400, of one episode each (the final one has --eval-episodes)
+INTERVAL = ["--eval-interval", "200", "--interval-eval-episodes", "1"]
 
 
 class UnboundedActions(gym.Env):
@@ -164,7 +166,7 @@ def test_polyak_averaging_and_the_hard_copy():
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    flags = [*TINY, "--eval-interval", "200", "--save-model", "--runs-dir", str(runs)]
+    flags = [*TINY, *INTERVAL, "--save-model", "--runs-dir", str(runs)]
     trained = run_in_process("td3_continuous_action.py", *flags)
     model = os.path.join(trained.summary["run_dir"], "agent.pt")
     reloaded = run_in_process("td3_continuous_action.py", *TINY, "--load-model", model,
@@ -199,7 +201,7 @@ def test_the_saved_actor_and_critics_evaluate_again_to_the_same_return(small_run
 
 def test_the_same_seed_gives_the_same_numbers(small_run, tmp_path):
     trained, _ = small_run
-    again = run_in_process("td3_continuous_action.py", *TINY, "--eval-interval", "200",
+    again = run_in_process("td3_continuous_action.py", *TINY, *INTERVAL,
                            "--runs-dir", str(tmp_path))  # fmt: skip
     logs = [read_scalars(r.summary["run_dir"]) for r in (trained, again)]
     for tag in ["charts/episodic_return", "losses/qf1_loss", "losses/actor_loss"]:

@@ -15,7 +15,7 @@ from scripttools import (
     assert_user_error,
     read_scalars,
     run_in_process,
-    run_script,
+    run_tracked_in_process,
     wandb_history,
 )
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -147,7 +147,8 @@ def test_a_classic_control_video_without_pygame_is_one_clear_line(tmp_path, monk
 TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
                "dqn": ["--total-timesteps", "600", "--learning-starts", "200"],
                "ppo_continuous_action": ["--env-id", "InvertedPendulum-v5", "--total-timesteps",
-                                         "1000", "--num-steps", "500"],
+                                         "1000", "--num-steps", "500", "--update-epochs", "1",
+                                         "--hidden-size", "8"],
                **dict.fromkeys(["td3_continuous_action", "sac_continuous_action"],
                                ["--env-id", "InvertedPendulum-v5", "--total-timesteps", "300",
                                 "--learning-starts", "100", "--batch-size", "16",
@@ -155,16 +156,12 @@ TRACK_SHORT = {**SHORT, "qlearning_tabular": ["--total-episodes", "50"],
 
 
 @pytest.mark.parametrize("name", ALL_SCRIPTS)
-def test_track_offline_logs_the_run_once(name, tmp_path):
-    # a subprocess: wandb patches TensorBoard's writer for the rest of the process
-    os.environ["WANDB_MODE"] = "offline"
-    try:
-        result = run_script(
-            f"{name}.py", *TRACK_SHORT[name], "--eval-episodes", "3", "--track",
-            "--capture-video", "--video-episodes", "1", "--runs-dir", str(tmp_path),
-        )  # fmt: skip
-    finally:
-        del os.environ["WANDB_MODE"]
+def test_track_offline_logs_the_run_once(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    result = run_tracked_in_process(
+        f"{name}.py", *TRACK_SHORT[name], "--eval-episodes", "3", "--track",
+        "--capture-video", "--video-episodes", "1", "--runs-dir", str(tmp_path),
+    )  # fmt: skip
     run_dir = result.summary["run_dir"]
     # one event file in the whole run folder: W&B's folder holds no copy of it (a copy there
     # was found again by W&B's watcher and copied again, 39 levels deep), so TensorBoard
