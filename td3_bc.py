@@ -75,7 +75,7 @@ class Args:
     tau: float = 0.005
     """the target network update rate (1: a hard copy)"""
     batch_size: int = 256
-    """the batch size of samples from the replay memory"""
+    """the batch size of samples from the dataset"""
     policy_noise: float = 0.2
     """the std of the noise on the target action (target policy smoothing), times the scale"""
     policy_frequency: int = 2
