@@ -112,10 +112,6 @@ class Args:
     """folder that holds the run folders"""
 
 
-# D4RL reference returns for hopper (random and expert policies): the normalised score is
-# 100 * (R - random) / (expert - random).
-D4RL_HOPPER_RANDOM = -20.272305
-D4RL_HOPPER_EXPERT = 3234.3
 # Windows per forward pass: enough to fill the matrix kernels, small enough for any memory.
 WINDOW_BATCH = 256
 BOOTSTRAP_SAMPLES = 5000
@@ -127,11 +123,6 @@ SEED_MAX = 2**32 - 1  # np.random.seed refuses anything outside [0, 2**32 - 1]
 # About what a run writes, for the space a full disk needs: each plot (PNG file and its copy
 # in the event file), each video (a 1,000-step MP4 at 480 x 480), the scalars and texts.
 FIGURE_BYTES, VIDEO_BYTES, EVENT_BYTES = 200_000, 3_000_000, 100_000
-
-
-def normalized_score(episode_return):
-    """D4RL normalised score of a hopper return: 0 random policy, 100 expert."""
-    return 100.0 * (episode_return - D4RL_HOPPER_RANDOM) / (D4RL_HOPPER_EXPERT - D4RL_HOPPER_RANDOM)
 
 
 def check_args(args):
@@ -909,7 +900,7 @@ if __name__ == "__main__":
     stats = dataset_summary(trajectories)
     print(f"dataset {args.dataset}: " + " ".join(f"{k}={fmt(v)}" for k, v in stats.items()))
     writer.add_text(
-        "dataset",
+        "dataset_statistics",
         "|statistic|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in stats.items()),
     )
     for key, value in stats.items():
@@ -1003,16 +994,19 @@ if __name__ == "__main__":
             )
             seconds = time.perf_counter() - start
             ep_returns, ep_lengths = out["returns"], out["lengths"]
-            scores = normalized_score(ep_returns)
+            scores = envs.normalized_score(args.env_id, ep_returns)
             # The normalised score is affine in the return: one interval serves both.
             ci_low, ci_high = bootstrap_ci(ep_returns, iqm, rng)
+            score_low, score_high = (
+                envs.normalized_score(args.env_id, x) for x in (ci_low, ci_high)
+            )
             print(
                 f"closed loop, target {target:.0f}: return IQM {iqm(ep_returns):.1f} (95% "
                 f"bootstrap CI {ci_low:.1f} - {ci_high:.1f}), mean {ep_returns.mean():.1f}, "
                 f"min {ep_returns.min():.1f}, max {ep_returns.max():.1f}; normalised score IQM "
-                f"{iqm(scores):.1f} ({normalized_score(ci_low):.1f} - "
-                f"{normalized_score(ci_high):.1f}), mean {scores.mean():.1f}; mean length "
-                f"{ep_lengths.mean():.0f}; {args.episodes} episodes in {seconds:.2f} s"
+                f"{iqm(scores):.1f} ({score_low:.1f} - {score_high:.1f}), mean "
+                f"{scores.mean():.1f}; mean length {ep_lengths.mean():.0f}; {args.episodes} "
+                f"episodes in {seconds:.2f} s"
             )
             writer.add_scalar("sweep/return_mean", ep_returns.mean(), int(target))
             writer.add_scalar("sweep/return_iqm", iqm(ep_returns), int(target))
@@ -1025,8 +1019,8 @@ if __name__ == "__main__":
                     writer.add_scalar("eval/normalized_score", scores[i], i)
                     writer.add_scalar("eval/episodic_length", ep_lengths[i], i)
                 writer.add_scalar("eval/normalized_score_iqm", iqm(scores), 0)
-                writer.add_scalar("eval/normalized_score_ci_low", normalized_score(ci_low), 0)
-                writer.add_scalar("eval/normalized_score_ci_high", normalized_score(ci_high), 0)
+                writer.add_scalar("eval/normalized_score_ci_low", score_low, 0)
+                writer.add_scalar("eval/normalized_score_ci_high", score_high, 0)
                 writer.add_scalar("charts/SPS", int(ep_lengths.sum() / seconds), 0)
                 summary.update(
                     eval_mean_return=ep_returns.mean(),

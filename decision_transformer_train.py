@@ -111,10 +111,6 @@ class Args:
     """the folder that holds the run folders"""
 
 
-# D4RL's hopper reference returns (random and expert policies): the normalised score is
-# 100 * (R - random) / (expert - random).
-D4RL_HOPPER_RANDOM = -20.272305
-D4RL_HOPPER_EXPERT = 3234.3
 LOG_EVERY = 100  # updates between logged losses (each the mean over those updates)
 TENSORBOARD_VIDEO_FPS = 25  # the GIF copy in TensorBoard: every n-th frame, half the size
 # CPU features that multiply bf16 matrices in hardware (torch.cpu.get_capabilities() names):
@@ -156,6 +152,9 @@ def check_args(args: Args) -> None:
             "--max-grad-norm must be > 0": args.max_grad_norm <= 0,
             "--return-scale must be > 0": args.return_scale <= 0,
             "--target-return needs at least one value": not args.target_return,
+            # a window of more steps than an episode has is padding, and its attention grows
+            # with the square of the window: 5,000 steps would need many GB
+            "--context must be at most --max-episode-steps": args.context > args.max_episode_steps,
         }
         problems += [message for message, bad in checks.items() if bad]
     if problems:
@@ -380,11 +379,6 @@ def rate_text(updates: int, seconds: float) -> str:
     return f"{key}={value:.{decimals}f}"
 
 
-def normalized_score(episode_return):
-    """D4RL normalised score of a hopper return: 0 a random policy, 100 an expert."""
-    return 100 * (episode_return - D4RL_HOPPER_RANDOM) / (D4RL_HOPPER_EXPERT - D4RL_HOPPER_RANDOM)
-
-
 def make_eval_envs(args: Args, video_dir: str | None = None) -> gym.vector.SyncVectorEnv:
     """One sub-env per closed-loop episode; with video_dir the first --video-episodes record
     their first episode through Gymnasium's RecordVideo (rendering changes no number)."""
@@ -458,12 +452,15 @@ if __name__ == "__main__":
     trajectories = load_trajectories(args.dataset, args.dataset_repo)
     probe_env = envs.make(args.env_id, render_mode="rgb_array" if args.capture_video else None)
     (state_dim,), (act_dim,) = probe_env.observation_space.shape, probe_env.action_space.shape
-    envs.check_dataset(trajectories, args.dataset, (state_dim,), (act_dim,), args.env_id)
+    envs.check_dataset(
+        trajectories, args.dataset, (state_dim,), (act_dim,), args.env_id, probe_env.action_space
+    )
     if args.capture_video:
         envs.check_can_record(probe_env)
     probe_env.close()
     data = flatten_dataset(trajectories, args.return_scale, args.max_episode_steps)
     episode_returns = envs.dataset_returns(trajectories)
+    fingerprint = envs.dataset_fingerprint(trajectories)  # the run records which data
     del trajectories  # the flat arrays hold all that training needs
 
     random.seed(args.seed)
@@ -537,7 +534,8 @@ if __name__ == "__main__":
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items()),
     )
-    writer.add_text("dataset", f"{args.dataset}: {dataset_summary}")
+    writer.add_text("dataset", f"{args.dataset} sha256:{fingerprint}")  # eval_stats reads it
+    writer.add_text("dataset_statistics", dataset_summary)
     eval_envs = make_eval_envs(args)
 
     def evaluate(update):  # the closed loop at every target; logged at this update
@@ -547,7 +545,7 @@ if __name__ == "__main__":
             returns = closed_loop(model, eval_envs, target, data, args)
             results[target] = returns
             writer.add_scalar(f"charts/eval_return_{target:g}", returns.mean(), update)
-            score = normalized_score(returns.mean())
+            score = envs.normalized_score(args.env_id, returns.mean())
             writer.add_scalar(f"charts/eval_normalized_score_{target:g}", score, update)
         model.train()
         return results
@@ -557,7 +555,7 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         print(
-            f"dataset {args.dataset}: {dataset_summary}; model "
+            f"dataset {args.dataset}: {dataset_summary}; sha256:{fingerprint}; model "
             f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters; precision "
             f"{precision} ({precision_reason})"
         )
@@ -632,7 +630,7 @@ if __name__ == "__main__":
         results = evaluate(update)
         summary = {}
         for k, (target, returns) in enumerate(results.items()):
-            scores = normalized_score(returns)
+            scores = envs.normalized_score(args.env_id, returns)
             print(
                 f"closed loop, target {target:g}: mean return {returns.mean():.1f} (std "
                 f"{returns.std():.1f}), normalised score {scores.mean():.1f}, over "

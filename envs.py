@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import hashlib
 import io
 import math
 import os
@@ -649,13 +650,14 @@ def normalized_score(env_id: str, episode_return):
     return 100 * (episode_return - random_return) / (expert_return - random_return)
 
 
-def load_dataset(name: str) -> list[dict]:
+def load_dataset(name: str, env_id: str | None = None) -> list[dict]:
     """Logged trajectories in D4RL's layout, one dict each: `observations`, `actions`,
     `rewards`, `terminals` (a terminal state reached), `timeouts` and `next_observations` where
     the data has them. `name` is a pickle of such a list (`--save-dataset`'s files, the Hub's
     `decision_transformer_gym_replay` ones: a pickle can run code, read only trusted ones), a
     Minari dataset's folder, or a Minari id in the local store (~/.minari/datasets, or
-    $MINARI_DATASETS_PATH). One error line for whatever cannot be read."""
+    $MINARI_DATASETS_PATH). A Minari dataset names the env it was recorded in: another than
+    `env_id` is refused (a pickle names none). One error line for whatever cannot be read."""
     path = os.path.expanduser(name)
     if os.path.isfile(path):
         try:
@@ -664,6 +666,11 @@ def load_dataset(name: str) -> list[dict]:
         except (EOFError, pickle.UnpicklingError) as error:
             why = "empty" if os.path.getsize(path) == 0 else f"truncated or no pickle ({error})"
             raise SystemExit(f"error: cannot read --dataset {name}: the file is {why}") from None
+        except MemoryError:
+            raise SystemExit(
+                f"error: --dataset {name} ({os.path.getsize(path) / 1e6:,.0f} MB on disk) does "
+                f"not fit in memory: {available_memory_text()}"
+            ) from None
         except Exception as error:  # a pickle of classes this program does not have...
             raise SystemExit(f"error: cannot read --dataset {name}: {error}") from None
         if not isinstance(trajectories, list) or not trajectories:
@@ -697,9 +704,20 @@ def load_dataset(name: str) -> list[dict]:
                     f"error: --dataset {name}: no such file, nor a Minari dataset in the local "
                     f"store {store}; with a network: minari download {name}"
                 )
+            recorded_in = dataset.env_spec.id if dataset.env_spec is not None else None
+            if env_id is not None and recorded_in not in (None, env_id):
+                raise SystemExit(
+                    f"error: --dataset {name} was recorded in {recorded_in}, not in --env-id "
+                    f"{env_id}: evaluate it in the env it came from (--env-id {recorded_in})"
+                )
             episodes = list(dataset.iterate_episodes())
         except (OSError, ValueError, KeyError, AssertionError) as error:
             raise SystemExit(f"error: cannot read the Minari dataset {name}: {error}") from None
+        except MemoryError:
+            raise SystemExit(
+                f"error: the Minari dataset {name} does not fit in memory: "
+                f"{available_memory_text()}"
+            ) from None
     if not episodes:
         raise SystemExit(f"error: the Minari dataset {name} holds no episodes")
     if not isinstance(episodes[0].observations, np.ndarray):
@@ -718,86 +736,167 @@ def load_dataset(name: str) -> list[dict]:
     ]
 
 
+def available_memory_text() -> str:
+    """How much memory is available (Linux's MemAvailable), for an error line."""
+    with contextlib.suppress(OSError, KeyError, ValueError):
+        with open("/proc/meminfo") as meminfo:
+            fields = dict(line.split(":", 1) for line in meminfo)
+        return f"{int(fields['MemAvailable'].split()[0]) * 1024 / 1e6:,.0f} MB are available"
+    return "this process could not allocate it"
+
+
 def check_dataset(
-    trajectories: list, name: str, obs_shape: tuple, action_shape: tuple, shapes_of="the env"
+    trajectories: list,
+    name: str,
+    obs_shape: tuple,
+    action_shape: tuple,
+    shapes_of="the env",
+    action_space: spaces.Box | None = None,
 ) -> None:
-    """One error line for the first trajectory whose fields are missing, no numbers, shaped
-    other than one reward a step and the observations (T, *obs_shape) and actions
-    (T, *action_shape) of `shapes_of` (the env, or a model), with no steps, or NaN or infinite
-    (the first such value, where, and how many more)."""
+    """One error line for the first trajectory that training would misread: fields missing,
+    no numbers (strings, objects), a shape other than one reward a step and the observations
+    (T, *obs_shape) and actions (T, *action_shape) of `shapes_of` (the env, or a model), no
+    steps, values NaN or infinite as float32 (the dtype the networks train in: a float64 past
+    float32's range becomes inf), flags (`terminals`, `dones`, `timeouts`) other than booleans
+    or 0/1 or a termination before the last step, or actions outside `action_space`'s bounds.
+    Each line names the trajectory, the field and the first bad step."""
     expected = {"rewards": (), "observations": obs_shape, "actions": action_shape}
     for i, trajectory in enumerate(trajectories):
+        where = f"error: --dataset {name}: trajectory {i}"
         if not isinstance(trajectory, dict) or not set(expected) <= set(trajectory):
             raise SystemExit(
-                f"error: --dataset {name}: trajectory {i} is no dict of observations, actions "
-                "and rewards (D4RL's layout)"
+                f"{where} is no dict of observations, actions and rewards (D4RL's layout)"
             )
         length = None  # T, set by the rewards, which come first
-        for key in (*expected, "next_observations"):
+        for key in (*expected, "next_observations", "terminals", "dones", "timeouts"):
             if key not in trajectory:
                 continue
             try:
-                values = np.asarray(trajectory[key], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise SystemExit(
-                    f"error: --dataset {name}: trajectory {i}'s {key} are not numbers"
-                ) from None
+                values = np.asarray(trajectory[key])
+            except ValueError:  # ragged: rows of different lengths
+                raise SystemExit(f"{where}'s {key} are no array: rows of unequal size") from None
+            if values.dtype.kind not in "biuf":  # NumPy casts "1.5" and "False" without a word
+                raise SystemExit(f"{where}'s {key} are not numbers ({values.dtype} values)")
             if length is None:
                 if values.shape == (0,):
-                    raise SystemExit(f"error: --dataset {name}: trajectory {i} has no steps")
+                    raise SystemExit(f"{where} has no steps")
                 if values.ndim != 1:
                     raise SystemExit(
-                        f"error: --dataset {name}: trajectory {i}'s rewards have shape "
-                        f"{values.shape}, not (T,): one a step"
+                        f"{where}'s rewards have shape {values.shape}, not (T,): one a step"
                     )
                 length = len(values)
-            shape = (length, *expected.get(key, obs_shape))
+            shape = (length, *expected.get(key, obs_shape if "obs" in key else ()))
             if values.shape != shape:
+                what = f"{shapes_of}'s {key.replace('next_', '')} are {shape[1:]} a step"
                 raise SystemExit(
-                    f"error: --dataset {name}: trajectory {i}'s {key} have shape {values.shape}, "
-                    f"not {shape}: {shapes_of}'s {key.replace('next_', '')} are {shape[1:]} a step"
+                    f"{where}'s {key} have shape {values.shape}, not {shape}: "
+                    + (what if "obs" in key or key == "actions" else "one a step")
                 )
+            if key in ("terminals", "dones", "timeouts"):
+                flags = values.astype(bool)
+                if values.dtype != bool and not np.isin(values, (0, 1)).all():
+                    step = int(np.argmax(~np.isin(values, (0, 1))))
+                    raise SystemExit(
+                        f"{where}'s {key} at step {step} hold {values[step]}: flags are "
+                        "booleans, or 0 and 1"
+                    )
+                if key != "timeouts" and flags[:-1].any():
+                    raise SystemExit(
+                        f"{where}'s {key} mark step {int(np.argmax(flags))} of {length} "
+                        "terminal: an episode ends there, so only its last step can be (split "
+                        "the trajectory)"
+                    )
+                continue
+            with np.errstate(over="ignore", invalid="ignore"):
+                values = values.astype(np.float32)
             if not np.isfinite(values).all():
                 bad = np.argwhere(~np.isfinite(values))
                 more = f"; {len(bad) - 1} more not finite" if len(bad) > 1 else ""
+                original = np.asarray(trajectory[key])[tuple(bad[0])]
+                what = "NaN or infinite" if not np.isfinite(original) else "beyond float32's range"
                 raise SystemExit(
-                    f"error: --dataset {name}: trajectory {i}'s {key} at step {bad[0][0]} hold "
-                    f"{values[tuple(bad[0])]} (NaN or infinite{more})"
+                    f"{where}'s {key} at step {bad[0][0]} hold {original} ({what}{more})"
                 )
+            if key == "actions" and action_space is not None:
+                # a float32 rounding of the bounds is no violation
+                low, high = (np.float32(b) for b in (action_space.low, action_space.high))
+                outside = (values < low - 1e-6) | (values > high + 1e-6)
+                if outside.any():
+                    step, joint = np.argwhere(outside)[0]
+                    raise SystemExit(
+                        f"{where}'s actions at step {step} hold {values[step, joint]:g} "
+                        f"(dimension {joint}), outside {shapes_of}'s bounds "
+                        f"[{low.flat[joint]:g}, {high.flat[joint]:g}]; "
+                        f"{int(outside.sum())} values outside in all"
+                    )
 
 
-def transitions(trajectories: list) -> dict:
+def transitions(trajectories: list, name: str = "the dataset") -> dict:
     """The trajectories' steps as one array each, float32 (bool `terminations`): `obs`,
     `actions`, `rewards`, `next_obs`, `terminations` ("terminals", or "dones" in older files;
     a time-limit cut is none). Without `next_observations`, each step's next observation is the
     one after it, and the last step of a trajectory that did not terminate is left out: its
-    next state is unknown, and its value bootstraps from it."""
+    next state is unknown, and its value bootstraps from it. One error line where the arrays
+    need more memory than is available, or where no transition is left."""
     columns = {key: [] for key in ("obs", "actions", "rewards", "next_obs", "terminations")}
     for trajectory in trajectories:
-        obs = np.asarray(trajectory["observations"], dtype=np.float32)
         terminals = np.asarray(trajectory.get("terminals", trajectory.get("dones")), dtype=bool)
-        if terminals.shape != (len(obs),):
+        if terminals.shape != (len(trajectory["rewards"]),):
             raise SystemExit(
-                "error: the dataset's trajectories need terminals (or dones), one a step"
+                f"error: --dataset {name}: its trajectories need terminals (or dones), one a step"
             )
-        if "next_observations" in trajectory:
-            next_obs, kept = np.asarray(trajectory["next_observations"], np.float32), len(obs)
-        else:  # a terminal step's next observation is never read: any will do
-            next_obs, kept = np.concatenate((obs[1:], obs[-1:])), len(obs) - (not terminals[-1])
-        for key, values in zip(
-            columns,
-            (obs, trajectory["actions"], trajectory["rewards"], next_obs, terminals),
-            strict=True,
-        ):
-            columns[key].append(
-                np.asarray(values, dtype=bool if key == "terminations" else np.float32)[:kept]
-            )
-    return {key: np.concatenate(values) for key, values in columns.items()}
+        kept = len(terminals)
+        if "next_observations" not in trajectory:  # the cut last step: its next state unknown
+            kept -= not terminals[-1]
+        columns["terminations"].append(terminals[:kept])
+    steps = sum(len(flags) for flags in columns["terminations"])
+    if steps == 0:
+        raise SystemExit(
+            f"error: --dataset {name} has no transition to learn from: every trajectory is one "
+            "step that did not terminate, and without next_observations its next state is unknown"
+        )
+    obs_size = int(np.prod(np.shape(trajectories[0]["observations"])[1:]))
+    action_size = int(np.prod(np.shape(trajectories[0]["actions"])[1:]))
+    # the per-trajectory float32 copies and their concatenation: twice the arrays at the peak
+    needed = 2 * steps * 4 * (2 * obs_size + action_size + 1)
+
+    def build():
+        for trajectory, flags in zip(trajectories, list(columns["terminations"]), strict=True):
+            kept = len(flags)
+            obs = np.asarray(trajectory["observations"], dtype=np.float32)
+            if "next_observations" in trajectory:
+                next_obs = np.asarray(trajectory["next_observations"], dtype=np.float32)
+            else:  # a terminal step's next observation is never read: any will do
+                next_obs = np.concatenate((obs[1:], obs[-1:]))
+            for key, values in (
+                ("obs", obs),
+                ("actions", trajectory["actions"]),
+                ("rewards", trajectory["rewards"]),
+                ("next_obs", next_obs),
+            ):
+                columns[key].append(np.asarray(values, dtype=np.float32)[:kept])
+        return {key: np.concatenate(values) for key, values in columns.items()}
+
+    return allocate(build, needed, f"--dataset {name}'s {steps:,} transitions")
 
 
 def dataset_returns(trajectories: list) -> np.ndarray:
     """Each trajectory's undiscounted return."""
     return np.array([float(np.sum(trajectory["rewards"])) for trajectory in trajectories])
+
+
+def dataset_fingerprint(trajectories: list) -> str:
+    """16 hex digits of a SHA-256 of the data as training reads it (observations, actions and
+    rewards as float32, terminations): the same data under two names has one fingerprint, two
+    files that differ anywhere have two. A run records it beside `--dataset`, and eval_stats
+    pools only runs of one fingerprint."""
+    digest = hashlib.sha256()
+    for trajectory in trajectories:
+        for key in ("observations", "actions", "rewards"):
+            digest.update(np.ascontiguousarray(trajectory[key], dtype=np.float32).tobytes())
+        flags = trajectory.get("terminals", trajectory.get("dones"))
+        digest.update(np.asarray(flags, dtype=bool).tobytes() + b"|")
+    return digest.hexdigest()[:16]
 
 
 @contextlib.contextmanager
@@ -818,6 +917,19 @@ def signals_held():
             signal.signal(sig, handler)
     if caught:
         signal.raise_signal(caught[0])  # to the handler it was meant for
+
+
+def quiet_interrupt(exc_type, exc, traceback, default_hook=sys.excepthook) -> None:
+    """sys.excepthook of every script (importing this module sets it): a Ctrl-C before the
+    training loop, while the data loads say, has nothing of the run to keep, so it is one line
+    and exit status 130, not a traceback. Inside the loop the scripts catch it themselves."""
+    if not issubclass(exc_type, KeyboardInterrupt):
+        return default_hook(exc_type, exc, traceback)
+    print("interrupted before training began", file=sys.stderr, flush=True)
+    os._exit(130)  # an exception raised in an excepthook would print one more traceback
+
+
+sys.excepthook = quiet_interrupt
 
 
 if "WindyGrid-v0" not in gym.registry:

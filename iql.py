@@ -366,12 +366,22 @@ if __name__ == "__main__":
         envs.check_can_record(video_env)
     obs_space, action_space = eval_env.observation_space, eval_env.action_space
     if args.load_model is None:  # the logged data, read and checked whole before the run folder
-        trajectories = envs.load_dataset(args.dataset)
+        trajectories = envs.load_dataset(args.dataset, args.env_id)
         envs.check_dataset(
-            trajectories, args.dataset, obs_space.shape, action_space.shape, args.env_id
+            trajectories, args.dataset, obs_space.shape, action_space.shape, args.env_id,
+            action_space,
+        )  # fmt: skip
+        data, data_returns = (
+            envs.transitions(trajectories, args.dataset),
+            envs.dataset_returns(trajectories),
         )
-        data, data_returns = envs.transitions(trajectories), envs.dataset_returns(trajectories)
+        fingerprint = envs.dataset_fingerprint(trajectories)  # the run records which data
         del trajectories
+        if args.batch_size > len(data["rewards"]):
+            raise SystemExit(
+                f"error: --batch-size {args.batch_size} is more than the dataset's "
+                f"{len(data['rewards'])} transitions"
+            )
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -471,8 +481,11 @@ if __name__ == "__main__":
         print(
             f"dataset {args.dataset}: {len(data_returns)} trajectories, {len(data['rewards'])} "
             f"transitions; trajectory returns mean {data_returns.mean():.1f}, median "
-            f"{np.median(data_returns):.1f}, best {data_returns.max():.1f}"
+            f"{np.median(data_returns):.1f}, best {data_returns.max():.1f}; sha256:{fingerprint}"
         )
+        writer.add_text("dataset", f"{args.dataset} sha256:{fingerprint}")  # eval_stats reads it
+    elif args.dataset != Args.dataset or args.total_updates != Args.total_updates:
+        print("note: --load-model evaluates the saved model: --dataset and --total-updates unread")
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -526,7 +539,7 @@ if __name__ == "__main__":
             batch = sample(data, rng, args.batch_size)
             losses = iql_update(agent, target_agent, optimizers, batch, args)
             actor_schedule.step()
-            if global_step % LOG_EVERY == 0:
+            if global_step % LOG_EVERY == 0 or global_step == args.total_updates:
                 scalars += [(tag, value.item(), global_step) for tag, value in losses.items()]
 
             progress = global_step / args.total_updates

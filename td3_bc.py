@@ -364,12 +364,22 @@ if __name__ == "__main__":
         envs.check_can_record(video_env)
     obs_space, action_space = eval_env.observation_space, eval_env.action_space
     if args.load_model is None:  # the logged data, read and checked whole before the run folder
-        trajectories = envs.load_dataset(args.dataset)
+        trajectories = envs.load_dataset(args.dataset, args.env_id)
         envs.check_dataset(
-            trajectories, args.dataset, obs_space.shape, action_space.shape, args.env_id
+            trajectories, args.dataset, obs_space.shape, action_space.shape, args.env_id,
+            action_space,
+        )  # fmt: skip
+        data, data_returns = (
+            envs.transitions(trajectories, args.dataset),
+            envs.dataset_returns(trajectories),
         )
-        data, data_returns = envs.transitions(trajectories), envs.dataset_returns(trajectories)
+        fingerprint = envs.dataset_fingerprint(trajectories)  # the run records which data
         del trajectories
+        if args.batch_size > len(data["rewards"]):
+            raise SystemExit(
+                f"error: --batch-size {args.batch_size} is more than the dataset's "
+                f"{len(data['rewards'])} transitions"
+            )
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -388,6 +398,10 @@ if __name__ == "__main__":
     if args.load_model is not None:
         try:  # weights_only: unpickling arbitrary objects could run arbitrary code
             state = torch.load(args.load_model, map_location=device, weights_only=True)
+            has_critic = any(key.startswith("critic.") for key in state)
+            if has_critic != bool(args.alpha):  # BC (--alpha 0) saves no critic
+                fix = "drop --alpha 0" if has_critic else "it is a BC model: add --alpha 0"
+                raise SystemExit(f"error: cannot load {args.load_model}: {fix}")
             agent.load_state_dict(state)  # strict: every weight of this network, its shape
         except Exception as error:  # foreign bytes fail in many ways: UnpicklingError, EOFError..
             detail = str(error).splitlines()  # load_state_dict's: a header, then what is wrong
@@ -472,8 +486,11 @@ if __name__ == "__main__":
         print(
             f"dataset {args.dataset}: {len(data_returns)} trajectories, {len(data['rewards'])} "
             f"transitions; trajectory returns mean {data_returns.mean():.1f}, median "
-            f"{np.median(data_returns):.1f}, best {data_returns.max():.1f}"
+            f"{np.median(data_returns):.1f}, best {data_returns.max():.1f}; sha256:{fingerprint}"
         )
+        writer.add_text("dataset", f"{args.dataset} sha256:{fingerprint}")  # eval_stats reads it
+    elif args.dataset != Args.dataset or args.total_updates != Args.total_updates:
+        print("note: --load-model evaluates the saved model: --dataset and --total-updates unread")
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -525,7 +542,7 @@ if __name__ == "__main__":
             batch = sample(data, rng, args.batch_size)
             update = td3_bc_update(agent, target_agent, optimizers, batch, global_step, args)
             losses = {**losses, **update}  # the actor's loss of its last update too
-            if global_step % LOG_EVERY == 0:
+            if global_step % LOG_EVERY == 0 or global_step == args.total_updates:
                 scalars += [(tag, value.item(), global_step) for tag, value in losses.items()]
 
             progress = global_step / args.total_updates

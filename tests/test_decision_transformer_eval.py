@@ -45,7 +45,6 @@ from decision_transformer_eval import (
     load_dataset,
     load_model,
     make_envs,
-    normalized_score,
     open_loop_predict,
     padded_window_action,
     plot_open_loop,
@@ -157,12 +156,6 @@ def test_returns_to_go_and_normalisation(trajectories):
     assert steps[0] == 0 and steps[50] == 50 and steps[119] == 99
     short = trajectory_inputs(trajectories[-1], mean, std, 1000.0, 120, 1000)
     assert len(short[0]) == LENGTHS[-1]
-
-
-def test_normalized_score():
-    assert normalized_score(-20.272305) == pytest.approx(0.0)
-    assert normalized_score(3234.3) == pytest.approx(100.0)
-    assert normalized_score(1607.0) == pytest.approx(100 * (1607 + 20.272305) / 3254.572305)
 
 
 def random_batch(model, batch, length, seed=0):
@@ -351,7 +344,8 @@ def test_non_finite_data_is_one_error_line(trajectories, field, value, message):
     strings = [dict(t) for t in trajectories]
     strings[0]["rewards"] = np.array(["a"] * LENGTHS[0], dtype=object)
     with pytest.raises(
-        SystemExit, match="^error: --dataset data.pkl: trajectory 0's rewards are not numbers$"
+        SystemExit,
+        match=r"^error: --dataset data.pkl: trajectory 0's rewards are not numbers \(object val",
     ):
         check_dataset(strings, 11, 3)
 
@@ -551,7 +545,7 @@ def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
     assert summary["best_return"] == pytest.approx(max(returns), abs=1e-3)
     assert 0 <= summary["best_mae"] <= 2 and -1 <= summary["low_corr"] <= 1
     assert summary["eval_normalized_score"] == pytest.approx(
-        normalized_score(summary["eval_mean_return"]), abs=1e-3
+        envs.normalized_score("Hopper-v5", summary["eval_mean_return"]), abs=1e-3
     )
     run_dir = summary["run_dir"]
     assert os.path.basename(run_dir).startswith("Hopper-v5__decision_transformer_eval__1__")
@@ -571,7 +565,9 @@ def test_end_to_end_offline_from_filled_cache(local, tmp_path, monkeypatch):
     events = EventAccumulator(run_dir, size_guidance={"images": 0, "tensors": 0})
     events.Reload()
     assert {"open_loop/best_trajectory", "dataset/returns"} <= set(events.Tags()["images"])
-    assert {"dataset/text_summary", "hyperparameters/text_summary"} <= set(events.Tags()["tensors"])
+    assert {"dataset_statistics/text_summary", "hyperparameters/text_summary"} <= set(
+        events.Tags()["tensors"]
+    )
 
 
 def wandb_records(path):

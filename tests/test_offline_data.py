@@ -2,15 +2,22 @@
 read alike, every bad file is one error line, the transitions of trajectories without next
 observations, D4RL's normalised score; decision_transformer_train.py reads a Minari id."""
 
+import io
+import math
+import os
 import pickle
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from minari import create_dataset_from_buffers
 from minari.data_collector.episode_buffer import EpisodeBuffer
-from scripttools import run_in_process
+from scripttools import assert_user_error, read_scalars, run_in_process
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
 
@@ -183,16 +190,43 @@ def one_not_finite(step, value):
         ([{**good(), "observations": [["x"] * 11] * 20}],
          "trajectory 0's observations are not numbers"),
         ([good(), good(steps=0)], "trajectory 1 has no steps"),
+        # np.asarray(["False"], bool) is True: strings are refused before any cast
+        (changed("terminals", lambda v: np.array([str(x) for x in v])),
+         "trajectory 1's terminals are not numbers (<U5 values)"),
+        (changed("terminals", lambda v: np.where(np.arange(20) == 3, np.nan, v)),
+         "trajectory 1's terminals at step 3 hold nan: flags are booleans, or 0 and 1"),
+        (changed("terminals", lambda v: v * 2.0), "terminals at step 19 hold 2.0: flags are"),
+        ([good(), {**good(seed=1), "timeouts": np.full(20, 0.5)}],
+         "trajectory 1's timeouts at step 0 hold 0.5: flags are booleans, or 0 and 1"),
+        (changed("terminals", lambda v: np.arange(20) >= 5),
+         "trajectory 1's terminals mark step 5 of 20 terminal: an episode ends there, so only "
+         "its last step can be"),
+        (changed("terminals", lambda v: v[:19]),
+         "trajectory 1's terminals have shape (19,), not (20,): one a step"),
+        # fits float64, overflows float32, the dtype training uses: inf, then NaN losses
+        (changed("observations", one_not_finite(2, 1e39)),
+         "trajectory 1's observations at step 2 hold 1e+39 (beyond float32's range)"),
+        (changed("rewards", one_not_finite(5, -3e40)),
+         "trajectory 1's rewards at step 5 hold -3e+40 (beyond float32's range)"),
+        (changed("actions", lambda v: np.where(np.arange(20)[:, None] == 6, 3.5, v)),
+         "trajectory 1's actions at step 6 hold 3.5 (dimension 0), outside the env's bounds "
+         "[-1, 1]; 3 values outside in all"),
+        ([{**good(), "observations": [[0.0] * 11] * 19 + [[0.0] * 10]}],
+         "trajectory 0's observations are no array: rows of unequal size"),
     ],
     ids=["obs-shape", "action-shape", "short-actions", "nan", "inf", "inf-more", "empty-file",
-         "truncated", "dict", "empty-list", "not-a-dict", "strings", "string-obs", "no-steps"],
+         "truncated", "dict", "empty-list", "not-a-dict", "strings", "string-obs", "no-steps",
+         "string-terminals", "nan-terminals", "terminals-2", "timeouts-half",
+         "terminal-midway", "short-terminals", "obs-past-float32", "reward-past-float32",
+         "action-out-of-bounds", "ragged"],
 )  # fmt: skip
 def test_bad_data_is_one_error_line(tmp_path, content, message):
     path = tmp_path / "data.pkl"
     path.write_bytes(content if isinstance(content, bytes) else pickle.dumps(content))
+    box = gym.spaces.Box(-1.0, 1.0, ACTION_SHAPE)
 
     def load_and_check(name):
-        envs.check_dataset(envs.load_dataset(name), name, OBS_SHAPE, ACTION_SHAPE)
+        envs.check_dataset(envs.load_dataset(name), name, OBS_SHAPE, ACTION_SHAPE, action_space=box)
 
     text = one_error_line(load_and_check, str(path))
     assert message.replace("DATA", str(path)) in text, text
@@ -249,4 +283,132 @@ def test_decision_transformer_train_reads_a_minari_id(store, tmp_path):
     )  # fmt: skip
     steps = sum(steps for steps, _ in EPISODES)
     assert f"dataset {MINARI_ID}: {len(EPISODES)} trajectories, {steps} steps" in result.stdout
+    fingerprint = envs.dataset_fingerprint(envs.load_dataset(MINARI_ID))
+    assert f"sha256:{fingerprint}" in result.stdout
+    too_long = run_in_process(
+        "decision_transformer_train.py", "--dataset", MINARI_ID, "--context", "5000", check=False
+    )
+    assert_user_error(too_long, "--context must be at most --max-episode-steps")
     assert result.summary["updates"] == 2
+
+
+def test_integer_flags_and_actions_on_the_bounds_are_good_data():
+    trajectory = good()
+    trajectory["terminals"] = trajectory["terminals"].astype(np.int64)  # 0 and 1
+    trajectory["timeouts"] = np.zeros(20)
+    trajectory["actions"][0] = [-1.0, 1.0, np.float32(1.0)]
+    box = gym.spaces.Box(-1.0, 1.0, ACTION_SHAPE)
+    envs.check_dataset([trajectory], "ok.pkl", OBS_SHAPE, ACTION_SHAPE, action_space=box)
+    assert envs.transitions([trajectory])["terminations"].tolist() == [False] * 19 + [True]
+
+
+def test_a_minari_dataset_of_another_env_is_refused_naming_both(store):
+    text = one_error_line(envs.load_dataset, MINARI_ID, "Walker2d-v5")
+    assert text == (
+        f"error: --dataset {MINARI_ID} was recorded in Hopper-v5, not in --env-id Walker2d-v5: "
+        "evaluate it in the env it came from (--env-id Hopper-v5)"
+    )
+    assert len(envs.load_dataset(MINARI_ID, "Hopper-v5")) == len(EPISODES)
+
+
+def test_no_usable_transition_and_too_little_memory_are_one_line(monkeypatch):
+    one_step = {"observations": [[0.0]], "actions": [[0.0]], "rewards": [1.0], "terminals": [0]}
+    text = one_error_line(envs.transitions, [one_step] * 3, "cut.pkl")
+    assert text.startswith("error: --dataset cut.pkl has no transition to learn from")
+    trajectories = [good(steps=50)] * 4
+    real_open = open
+
+    def tight_meminfo(path, *args, **kwargs):  # 10 kB available: less than the arrays need
+        if path == "/proc/meminfo":
+            return io.StringIO("MemTotal: 100 kB\nMemAvailable: 10 kB\n")
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", tight_meminfo)
+    text = one_error_line(envs.transitions, trajectories, "big.pkl")
+    needed = 2 * 200 * 4 * (2 * 11 + 3 + 1) / 1e6
+    assert text == (
+        f"error: --dataset big.pkl's 200 transitions needs {needed:,.0f} MB of memory; "
+        "0 MB are available"
+    )
+
+
+def test_the_fingerprint_tells_data_apart_not_names(store, tmp_path):
+    pickled = envs.load_dataset(write_pickle(tmp_path / "a.pkl", d4rl_trajectories()))
+    fingerprint = envs.dataset_fingerprint(pickled)
+    assert len(fingerprint) == 16 and int(fingerprint, 16) >= 0
+    # the same episodes from Minari, or under another name: the same fingerprint
+    assert envs.dataset_fingerprint(envs.load_dataset(MINARI_ID)) == fingerprint
+    copy = envs.load_dataset(write_pickle(tmp_path / "b.pkl", d4rl_trajectories()))
+    assert envs.dataset_fingerprint(copy) == fingerprint
+    copy[1]["rewards"] = copy[1]["rewards"].copy()
+    copy[1]["rewards"][3] += 1e-3  # one reward changed
+    assert envs.dataset_fingerprint(copy) != fingerprint
+    other = d4rl_trajectories()
+    other[0]["terminals"] = np.zeros_like(other[0]["terminals"])  # one termination less
+    assert envs.dataset_fingerprint(other) != fingerprint
+
+
+def test_ctrl_c_before_training_is_one_line_and_exit_130(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-c", "import envs; raise KeyboardInterrupt"],
+        capture_output=True, text=True, cwd=tmp_path,
+        env={"PYTHONPATH": str(Path(envs.__file__).parent)},
+    )  # fmt: skip
+    assert (result.returncode, result.stderr) == (130, "interrupted before training began\n")
+
+
+TINY_RUN = ["--hidden-sizes", "8", "--batch-size", "8", "--eval-interval", "0",
+            "--eval-episodes", "1", "--max-episode-steps", "5"]  # fmt: skip
+
+
+def test_a_short_offline_run_logs_its_losses_and_records_its_data(tmp_path):
+    path = write_pickle(tmp_path / "data.pkl", d4rl_trajectories())
+    fingerprint = envs.dataset_fingerprint(envs.load_dataset(path))
+    for script in ("td3_bc.py", "iql.py"):
+        runs = tmp_path / script
+        result = run_in_process(
+            script, "--dataset", path, "--total-updates", "20", *TINY_RUN, "--runs-dir", str(runs)
+        )
+        assert f"sha256:{fingerprint}" in result.stdout
+        scalars = read_scalars(result.summary["run_dir"])
+        # fewer updates than LOG_EVERY: the losses of the last update are still logged
+        assert scalars["losses/qf_loss"][-1][0] == 20 and math.isfinite(
+            scalars["losses/qf_loss"][-1][1]
+        )
+        accumulator = EventAccumulator(result.summary["run_dir"], size_guidance={"tensors": 0})
+        accumulator.Reload()
+        (event,) = accumulator.Tensors("dataset/text_summary")
+        assert event.tensor_proto.string_val[0].decode() == f"{path} sha256:{fingerprint}"
+
+
+def test_offline_flags_that_cannot_work_are_one_line_and_no_run_folder(store, tmp_path):
+    path, runs = write_pickle(tmp_path / "data.pkl", d4rl_trajectories()), tmp_path / "runs"
+    steps = sum(steps for steps, _ in EPISODES)
+    for script in ("td3_bc.py", "iql.py"):
+        result = run_in_process(
+            script, "--dataset", path, *TINY_RUN, "--batch-size", "1000", "--runs-dir", str(runs),
+            check=False,
+        )  # fmt: skip
+        assert_user_error(result, f"--batch-size 1000 is more than the dataset's {steps} trans")
+        result = run_in_process(
+            script, "--dataset", MINARI_ID, "--env-id", "Walker2d-v5", *TINY_RUN, check=False
+        )
+        assert_user_error(result, "was recorded in Hopper-v5, not in --env-id Walker2d-v5")
+    assert not runs.exists()
+
+
+def test_a_bc_model_reloads_with_alpha_0_and_says_what_it_ignores(tmp_path):
+    path, runs = write_pickle(tmp_path / "data.pkl", d4rl_trajectories()), str(tmp_path / "runs")
+    trained = run_in_process(
+        "td3_bc.py", "--dataset", path, "--alpha", "0", "--total-updates", "4", "--save-model",
+        *TINY_RUN, "--runs-dir", runs,
+    )  # fmt: skip
+    model = os.path.join(trained.summary["run_dir"], "agent.pt")
+    result = run_in_process("td3_bc.py", "--load-model", model, *TINY_RUN, check=False)
+    assert_user_error(result, f"cannot load {model}: it is a BC model: add --alpha 0")
+    again = run_in_process(
+        "td3_bc.py", "--load-model", model, "--alpha", "0", "--dataset", path, *TINY_RUN,
+        "--runs-dir", runs,
+    )  # fmt: skip
+    assert "--dataset and --total-updates unread" in again.stdout
+    assert again.summary["eval_mean_return"] == trained.summary["eval_mean_return"]
