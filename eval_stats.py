@@ -16,11 +16,20 @@ Inputs: folders, searched recursively (symlinks followed), and CSV score tables:
                          save it too: UTF-8 or UTF-16, a byte-order mark, `;` or tabs and
                          a decimal comma, Excel's sep= line)
 
+Tasks: an env id, and for an offline run the dataset it learnt from, as its text summary
+`dataset` records it ("NAME sha256:FINGERPRINT", the content's fingerprint): runs on different
+data never pool. Where an env's runs learnt from several datasets, each is a task of its own,
+named `ENV [FILE]` (FILE the dataset's base name, with the fingerprint's first digits where two
+share one; `ENV [no dataset record]` for runs that name none); where they share one, the task
+is the env id and its table names the dataset. A score table's row names a task as the tables
+print it; a row naming only an env id joins the env's one task, and is an error where it has
+several.
+
 Scores: --tag names the scalar (default eval/episodic_return; a run without it, killed or
 partial, is left out as unfinished, or with --include-unfinished-runs scored from
-charts/episodic_return and marked in the tables; whatever the tag, a run whose event file was
-cut short is unfinished too, scored from the records before the cut); --score turns values
-into a number:
+charts/episodic_return, or an offline run's last charts/greedy_return, and marked in the
+tables; whatever the tag, a run whose event file was cut short is unfinished too, scored from
+the records before the cut); --score turns values into a number:
   last-eval  mean of the values logged at the tag's last step: the final evaluation
   mean       mean of all values
   last-n     mean of the last --last-n values (giving --last-n alone means --score last-n)
@@ -144,6 +153,19 @@ BUILTIN_REFERENCES = {
 }
 EVAL_TAG = "eval/episodic_return"
 TRAIN_TAG = "charts/episodic_return"
+# The offline scripts' interval evaluations (a few greedy episodes every --eval-interval
+# updates): their training has no episodes, so no charts/episodic_return.
+GREEDY_TAG = "charts/greedy_return"
+# An offline run's text summary `dataset`, written once at step 0: the --dataset value as given
+# (a path or a Minari id) and 16 hex digits of the data's sha256, the same for the same content
+# under any name. SummaryWriter.add_text stores it under the tag "dataset/text_summary".
+DATASET_TEXT = "dataset"
+DATASET_RECORD = re.compile(r"(?P<name>.+) sha256:(?P<fingerprint>[0-9a-f]{16})")
+FINGERPRINT = re.compile(r"[0-9a-f]{16}")
+# A task as the tables print it where its env has several: "Hopper-v5 [hopper-medium.pkl]".
+TASK_NAME = re.compile(r"(?P<env_id>.+?) \[(?P<dataset>.+)\]")
+NO_DATASET = "no dataset record"  # the bracket of runs that name no dataset, beside some that do
+STEPS_AXIS, UPDATES_AXIS = "environment steps", "updates"
 SUCCESS_TAG = "eval/success_rate"
 # Logged (value 1.0, at the global step of the first non-finite loss or return) by a script
 # whose training diverged, before it exits.
@@ -418,7 +440,8 @@ def scalar_value(value) -> float | None:
     kind = value.WhichOneof("value")
     if kind == "simple_value":
         return value.simple_value
-    if kind == "tensor":
+    # A text summary (add_text) is a tensor of strings: never a number.
+    if kind == "tensor" and value.metadata.plugin_data.plugin_name != "text":
         # Imported here: TensorBoard's TensorFlow stub takes 0.1 s to load, PyTorch logs need none.
         from tensorboard.util import tensor_util
 
@@ -428,8 +451,23 @@ def scalar_value(value) -> float | None:
     return None  # images, histograms, text
 
 
-def read_run_scalars(run_dir: Path, notes: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Every scalar of a run as tag -> (steps, values) ordered by step; notes on cut files.
+def text_value(value) -> str | None:
+    """The string of a text summary (SummaryWriter.add_text's tensor of one string), or None."""
+    if value.metadata.plugin_data.plugin_name != "text" or len(value.tensor.string_val) != 1:
+        return None
+    return value.tensor.string_val[0].decode("utf-8", errors="replace")
+
+
+@dataclass
+class RunLog:
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]]
+    """tag -> (steps, values), ordered by step"""
+    texts: dict[str, list[str]]
+    """tag (without add_text's "/text_summary") -> the texts logged under it, in order"""
+
+
+def read_run(run_dir: Path, notes: list[str]) -> RunLog:
+    """Every scalar and text summary of a run; notes on cut files.
 
     Only event files directly in the run folder are read: SummaryWriter.add_hparams writes a
     subfolder that repeats the run's metrics.
@@ -439,6 +477,7 @@ def read_run_scalars(run_dir: Path, notes: list[str]) -> dict[str, tuple[np.ndar
         raise LookupError(f"no {EVENT_FILE_PREFIX}* file")
     steps: dict[str, list[int]] = {}
     values: dict[str, list[float]] = {}
+    texts: dict[str, list[str]] = {}
     for path in files:
         payloads, truncated = read_event_records(path)
         if truncated:
@@ -456,12 +495,37 @@ def read_run_scalars(run_dir: Path, notes: list[str]) -> dict[str, tuple[np.ndar
                 if number is not None:
                     steps.setdefault(value.tag, []).append(event.step)
                     values.setdefault(value.tag, []).append(number)
+                    continue
+                text = text_value(value)
+                if text is not None:
+                    texts.setdefault(value.tag.removesuffix("/text_summary"), []).append(text)
     scalars = {}
     for tag, tag_steps in steps.items():
         # A stable sort keeps the logged order of equal steps (a resumed run's files in order).
         order = np.argsort(np.array(tag_steps), kind="stable")
         scalars[tag] = (np.array(tag_steps)[order], np.array(values[tag], dtype=np.float64)[order])
-    return scalars
+    return RunLog(scalars, texts)
+
+
+def read_run_scalars(run_dir: Path, notes: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every scalar of a run as tag -> (steps, values) ordered by step; notes on cut files."""
+    return read_run(run_dir, notes).scalars
+
+
+def dataset_record(texts: dict[str, list[str]]) -> tuple[str, str] | None:
+    """(name, fingerprint) of the dataset an offline run learnt from, from its text summary
+    `dataset`; None for a run without one (an online run, or an offline run older than the
+    record; the Decision Transformer's older `NAME: SUMMARY` text is not one). LookupError for a
+    run whose event files name two different datasets."""
+    records = {}
+    for text in texts.get(DATASET_TEXT, []):
+        match = DATASET_RECORD.fullmatch(text)
+        if match:
+            records.setdefault(match["fingerprint"], match["name"])
+    if len(records) > 1:
+        named = ", ".join(f"{name} (sha256:{fp})" for fp, name in records.items())
+        raise LookupError(f"its event files name {len(records)} datasets: {named}")
+    return next(((name, fp) for fp, name in records.items()), None)
 
 
 # ---------------------------------------------------------------------------------------
@@ -482,10 +546,23 @@ class ScoredRun:
     curve: tuple[np.ndarray, np.ndarray] | None = None
     """(steps, values) of the learning curve"""
     curve_tag: str = TRAIN_TAG
+    """the tag of its learning curve; "" for a score table's row, which has none"""
     unfinished: bool = False
     """it has no final evaluation, or its event file was cut short (killed, partial)"""
     diverged: bool = False
     """scored at its task's random score: its training diverged (NaN)"""
+    dataset: str | None = None
+    """the data an offline run learnt from, as it named it (--dataset); a score table's name"""
+    fingerprint: str | None = None
+    """16 hex digits of the data's sha256: the same content under any name has the same"""
+    env_only: bool = False
+    """a score table's row that names only its env id: it joins the env's one task"""
+    task: str = ""
+    """what it is grouped under: its env id, and its dataset where the env has several (set by
+    name_tasks; until then the env id)"""
+
+    def __post_init__(self):
+        self.task = self.task or self.env_id
 
 
 def run_score(
@@ -493,7 +570,7 @@ def run_score(
 ) -> tuple[float, str]:
     """A run's score (NaN or infinite where it diverged) and the tag it came from; LookupError
     with the reason when it has none."""
-    candidates = [tag] if tag else [EVAL_TAG, TRAIN_TAG]
+    candidates = [tag] if tag else [EVAL_TAG, TRAIN_TAG, GREEDY_TAG]
     for name in candidates:
         if name not in scalars:
             continue
@@ -501,8 +578,8 @@ def run_score(
         if score == "auto":
             # This project's evaluation is one block of episodes (step = episode index): all
             # of it counts. Training returns drift as the agent learns: only the latest count.
-            # Other tags (SB3's eval/mean_reward, charts/expected_return) log one value per
-            # evaluation: the last is the final policy's.
+            # Other tags (SB3's eval/mean_reward, charts/expected_return, an offline run's
+            # charts/greedy_return) log one value per evaluation: the last is the latest policy's.
             score = {EVAL_TAG: "mean", TRAIN_TAG: "last-n"}.get(name, "last-eval")
         if score == "mean":
             result = values.mean()
@@ -531,8 +608,13 @@ def collect_runs(
     Unfinished runs are skipped (`"unfinished": CAUSE`) unless include_unfinished_runs scores
     them from what they logged, marked: without --tag, a run without eval/episodic_return never
     reached its final evaluation (killed, or still going) and its training returns come from an
-    earlier, weaker policy; whatever the tag, a run whose event file was cut short (killed
+    earlier, weaker policy (an offline run's from its last interval evaluation,
+    charts/greedy_return); whatever the tag, a run whose event file was cut short (killed
     mid-write) may lack the end of what it logged (8 of its 10 evaluation episodes).
+
+    An offline run carries the dataset its text summary names (dataset, fingerprint), which
+    name_tasks makes part of its task; its learning curve is charts/greedy_return against
+    updates, where an online run's is charts/episodic_return against environment steps.
 
     A diverged run (it logs charts/diverged, or its score is NaN or infinite) is a failure,
     scored at its task's random score and marked; it is skipped (`"diverged": True`) where the
@@ -547,7 +629,8 @@ def collect_runs(
             continue
         cuts = []  # a note for each of the run's event files that was cut short
         try:
-            scalars = read_run_scalars(folder.path, cuts)
+            log = read_run(folder.path, cuts)
+            scalars, record = log.scalars, dataset_record(log.texts)
             tags_seen |= set(scalars)
             if DIVERGED_TAG in scalars:  # whatever else it logs (NaN, returns of a policy)
                 value, source = math.nan, DIVERGED_TAG
@@ -589,10 +672,11 @@ def collect_runs(
                         "diverged": True,
                         "env_id": env_id,
                         "algorithm": folder.algorithm,
+                        "fingerprint": record and record[1],  # its task, for its row's count
                     }
                 )
                 continue
-        no_evaluation = not tag and source == TRAIN_TAG
+        no_evaluation = not tag and source in (TRAIN_TAG, GREEDY_TAG)
         unfinished = not diverged and (no_evaluation or bool(cuts))
         if unfinished and not include_unfinished_runs:
             if no_evaluation:
@@ -604,8 +688,12 @@ def collect_runs(
             skipped.append({"run_dir": str(folder.path), "reason": reason, "unfinished": cause})
             continue
         success = None if diverged else scalars.get(SUCCESS_TAG)
-        # The evaluation block is indexed by episode, not env step: curves come from training.
-        curve_tag = TRAIN_TAG if tag in (None, EVAL_TAG) else tag
+        # The evaluation block is indexed by episode, not env step: curves come from training,
+        # or for an offline run, which has no training episodes, its interval evaluations.
+        if tag in (None, EVAL_TAG):
+            curve_tag = TRAIN_TAG if record is None else GREEDY_TAG
+        else:
+            curve_tag = tag
         curve = scalars.get(curve_tag)
         if curve is not None:  # a diverged run's last returns may be NaN: its finite points
             finite = np.isfinite(curve[1])
@@ -623,19 +711,25 @@ def collect_runs(
                 curve_tag=curve_tag,
                 unfinished=unfinished,
                 diverged=diverged,
+                dataset=record and record[0],
+                fingerprint=record and record[1],
             )
         )
     if tag and tags_seen and tag not in tags_seen:
         shown = ", ".join(sorted(tags_seen)[:12]) + (", ..." if len(tags_seen) > 12 else "")
         raise SystemExit(f"error: no run logs --tag {tag}; the runs log: {shown}")
     # Runs included for a cut file are named by its note; these lack the final evaluation.
-    included = [run.origin for run in runs if run.unfinished and not tag and run.tag == TRAIN_TAG]
-    if included:
-        notes.append(
-            f"{len(included)} unfinished runs (no {EVAL_TAG}: killed or partial?) are scored "
-            f"from their training returns, {TRAIN_TAG}, an earlier policy than a final "
-            "evaluation: " + ", ".join(included)
-        )
+    for source, scored_from in (
+        (TRAIN_TAG, "their training returns"),
+        (GREEDY_TAG, "their last interval evaluation (offline runs)"),
+    ):
+        included = [r.origin for r in runs if r.unfinished and not tag and r.tag == source]
+        if included:
+            notes.append(
+                f"{len(included)} unfinished runs (no {EVAL_TAG}: killed or partial?) are scored "
+                f"from {scored_from}, {source}, an earlier policy than a final evaluation: "
+                + ", ".join(included)
+            )
     return runs, skipped, notes
 
 
@@ -675,6 +769,10 @@ def table_dialect(text: str) -> tuple[str, bool]:
 def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> list[ScoredRun]:
     """Runs from a CSV with columns env_id, algorithm, seed, score (constants may stand in).
 
+    The env_id cell may name a task as the tables print it, `ENV [DATASET]`; columns dataset
+    and fingerprint (as scores.csv writes them) name the data too. A row that names only an env
+    id joins the env's one task (name_tasks).
+
     As spreadsheets save them too: a byte-order mark, CRLF line ends, `;` or tab delimiters
     (with either, a decimal comma: 1,5), Excel's `sep=` line, quoted or padded headers and
     empty rows (`;;;`) at the end.
@@ -709,7 +807,15 @@ def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> l
             )
         cells = dict(zip(header, (cell.strip() for cell in row), strict=False))
         values = {c: given.get(c) or cells.get(c, "") for c in CSV_COLUMNS}
-        values["env_id"] = task_id(values["env_id"])
+        named = TASK_NAME.fullmatch(values["env_id"])  # "Hopper-v5 [hopper-medium.pkl]"
+        values["env_id"] = task_id(named["env_id"] if named else values["env_id"])
+        dataset = cells.get("dataset") or (named and named["dataset"]) or None
+        fingerprint = cells.get("fingerprint") or None
+        if fingerprint is not None and not FINGERPRINT.fullmatch(fingerprint):
+            raise SystemExit(
+                f"error: {path} line {line}: a fingerprint is 16 lowercase hex digits, got "
+                f"{fingerprint!r}"
+            )
         score_text = values["score"]
         if delimiter != "," and re.fullmatch(r"[-+]?\d*,\d+", score_text):
             score_text = score_text.replace(",", ".")  # the decimal comma of `;` and tabs
@@ -731,22 +837,157 @@ def read_score_table(path: Path, env_id: str | None, algorithm: str | None) -> l
                 origin,
                 value,
                 cells.get("tag", ""),
+                curve_tag="",
                 # scores.csv's own marks: read back, it says what it held
                 unfinished=cells.get("unfinished") == "1",
                 diverged=cells.get("diverged") == "1",
+                dataset=None if dataset == NO_DATASET else dataset,
+                fingerprint=fingerprint,
+                env_only=not (named or dataset or fingerprint),
             )
         )
     return runs
+
+
+# ---------------------------------------------------------------------------------------
+# Tasks: an env id, and the dataset an offline run learnt from. Two datasets are two tasks,
+# however the runs are named; one content under two names is one.
+
+
+def basename(name: str) -> str:
+    """The last part of a dataset's path or Minari id: hopper-medium.pkl, medium-v0."""
+    return re.split(r"[/\\]", name.rstrip("/\\"))[-1] or name
+
+
+def dataset_labels(names: dict[str, set[str]]) -> dict[str, str]:
+    """What a task name says of each of an env's datasets (fingerprint -> its names): the base
+    name of the file or Minari id (of the first name, where one content has several), and
+    where two contents share one, the first digits of the fingerprint that tell them apart."""
+    bases = {fingerprint: min(map(basename, named)) for fingerprint, named in names.items()}
+    labels = {}
+    for fingerprint, base in bases.items():
+        rivals = [other for other, other_base in bases.items() if other_base == base]
+        if len(rivals) == 1:
+            labels[fingerprint] = base
+            continue
+        digits = next(n for n in range(8, 17) if len({r[:n] for r in rivals}) == len(rivals))
+        labels[fingerprint] = f"{base} sha256:{fingerprint[:digits]}"
+    return labels
+
+
+def describe_dataset(dataset: dict) -> str:
+    """A dataset as the tables and notes show it, its names joined by = and its fingerprint:
+    /data/hopper-medium.pkl (sha256:0123456789abcdef)."""
+    shown = " = ".join(dataset["names"])
+    return shown if dataset["sha256"] is None else f"{shown} (sha256:{dataset['sha256']})"
+
+
+def task_label(run: ScoredRun, names: dict[str, set[str]], labels: dict[str, str]) -> str:
+    """The bracket of a run's task where its env has several: its dataset's label, NO_DATASET,
+    or for a score table's row without a fingerprint, the label of the dataset it names (as
+    printed, by a name, or by a base name), or else the name itself. LookupError where the
+    name fits two datasets."""
+    if run.fingerprint:
+        return labels[run.fingerprint]
+    if run.dataset is None:
+        return NO_DATASET
+    matches = sorted(
+        label
+        for fingerprint, label in labels.items()
+        if run.dataset in {label, *names[fingerprint], *map(basename, names[fingerprint])}
+    )
+    if len(matches) > 1:
+        raise LookupError(matches)
+    return matches[0] if matches else run.dataset  # a dataset no run here learnt from
+
+
+def name_tasks(runs: Sequence[ScoredRun]) -> tuple[list[str], dict[str, dict | None]]:
+    """Set each run's task from its env id and its dataset; return notes saying how, and each
+    task's dataset ({"names": [...], "sha256": fingerprint or None}, or None).
+
+    An env whose runs share one dataset (or name none) is one task, named by its env id.
+    Otherwise each dataset is a task of its own, `ENV [LABEL]` (dataset_labels, task_label),
+    and the runs that name none are `ENV [no dataset record]`. A score table's row that names
+    only the env id joins the env's one task, and is an error where the env has several: it
+    would be a guess.
+    """
+    notes, datasets = [], {}
+    for env_id in sorted({run.env_id for run in runs}):
+        of_env = [run for run in runs if run.env_id == env_id]
+        names: dict[str, set[str]] = {}
+        for run in of_env:
+            if run.fingerprint:
+                names.setdefault(run.fingerprint, set()).add(run.dataset or run.fingerprint)
+        labels = dataset_labels(names)
+        labelled, env_only = [], [run for run in of_env if run.env_only]
+        for run in of_env:
+            if run.env_only:
+                continue
+            try:
+                labelled.append((run, task_label(run, names, labels)))
+            except LookupError as error:
+                raise SystemExit(
+                    f"error: {run.origin}: dataset {run.dataset} could be "
+                    + " or ".join(f"{env_id} [{label}]" for label in error.args[0])
+                    + ": write the task it means as the tables print it"
+                ) from None
+        found = sorted({label for _, label in labelled}) or [NO_DATASET]
+        if env_only and len(found) > 1:
+            raise SystemExit(
+                f"error: {env_only[0].origin}: {env_id} could be "
+                + " or ".join(f"{env_id} [{label}]" for label in found)
+                + ": write the task it means in its env_id cell, as the tables print it"
+            )
+        several = len(found) > 1
+        task_of = {label: f"{env_id} [{label}]" if several else env_id for label in found}
+        for run, label in labelled + [(run, found[0]) for run in env_only]:
+            run.task = task_of[label]
+        fingerprint_of = {label: fingerprint for fingerprint, label in labels.items()}
+        for label, task in task_of.items():
+            fingerprint = fingerprint_of.get(label)
+            named = sorted(names[fingerprint]) if fingerprint else [label]
+            datasets[task] = (
+                None if label == NO_DATASET else {"names": named, "sha256": fingerprint}
+            )
+
+        # What was named, and how: a reader must be able to tell which data each row learnt from.
+        if several:
+            parts = [
+                f"{task} is {describe_dataset(datasets[task])}"
+                if datasets[task]
+                else f"{task} holds the runs that name none (online runs, or older offline runs)"
+                for task in task_of.values()
+            ]
+            notes.append(
+                f"{env_id}: its runs learnt from different data, each dataset a task of its own "
+                "(runs on different data never pool): " + "; ".join(parts)
+            )
+        elif datasets[env_id]:
+            shown = describe_dataset(datasets[env_id])
+            notes.append(f"{env_id}: every run learnt from one dataset, {shown}")
+            if env_only:
+                notes.append(
+                    f"{len(env_only)} score-table row{'s' if len(env_only) > 1 else ''} naming "
+                    f"only {env_id} joined its one task, on {shown}: "
+                    + ", ".join(run.origin for run in env_only)
+                )
+        for fingerprint, named in names.items():
+            if len(named) > 1:
+                notes.append(
+                    f"{task_of[labels[fingerprint]]}: one dataset under {len(named)} names (the "
+                    f"same sha256:{fingerprint}), one task: {', '.join(sorted(named))}"
+                )
+    return notes, datasets
 
 
 def duplicate_seed_notes(runs: Sequence[ScoredRun]) -> list[str]:
     """A warning for each group that holds a seed twice (a copy, or a re-evaluation)."""
     origins: dict[tuple[str, str, int], list[str]] = {}
     for run in runs:
-        origins.setdefault((run.env_id, run.algorithm, run.seed), []).append(run.origin)
+        origins.setdefault((run.task, run.algorithm, run.seed), []).append(run.origin)
     return [
-        f"warning: {env_id} / {algorithm} holds seed {seed} {len(where)} times: " + ", ".join(where)
-        for (env_id, algorithm, seed), where in sorted(origins.items())
+        f"warning: {task} / {algorithm} holds seed {seed} {len(where)} times: " + ", ".join(where)
+        for (task, algorithm, seed), where in sorted(origins.items())
         if len(where) > 1
     ]
 
@@ -1001,32 +1242,42 @@ def analyse(
     skipped: Sequence[dict] = (),
 ) -> tuple[dict, list[str]]:
     """Everything stats.json holds (groups, aggregate, improvement, profile), and notes; a
-    group's row counts the diverged runs that skipped holds for want of a random score."""
-    notes = []
+    group's row counts the diverged runs that skipped holds for want of a random score.
+
+    Groups are (task, algorithm): each run's task is named first (name_tasks, which sets
+    run.task), so runs on different datasets never pool. References go by env id."""
+    notes, datasets = name_tasks(runs)
+    env_of = {run.task: run.env_id for run in runs}
+    # A left-out run's task: the one of the scored runs from event files on its data.
+    task_of = {(run.env_id, run.fingerprint): run.task for run in runs if run.curve_tag}
     left_out = Counter(
-        (entry["env_id"], entry["algorithm"])
+        (task_of.get((entry["env_id"], entry["fingerprint"]), entry["env_id"]), entry["algorithm"])
         for entry in skipped
         if entry.get("diverged") and entry["env_id"] not in references
     )
     members: dict[tuple[str, str], list[ScoredRun]] = {}
-    for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm)):
-        members.setdefault((run.env_id, run.algorithm), []).append(run)
+    for run in sorted(runs, key=lambda r: (r.task, r.algorithm)):
+        members.setdefault((run.task, run.algorithm), []).append(run)
     # Sorted scores: the statistics take each stratum's runs in ascending order.
     scores = {key: np.sort([run.score for run in group]) for key, group in members.items()}
-    tasks = sorted({env_id for env_id, _ in scores})
     algorithms = sorted({algorithm for _, algorithm in scores})
     # Normalising is affine: it keeps each stratum's order (or reverses it, if expert < random,
     # which the symmetric IQM and median do not mind), so the raw scores' counts serve.
+    task_references = {
+        task: references[env_id] for task, env_id in env_of.items() if env_id in references
+    }
     normalised = {
-        key: normalise(x, references[key[0]]) for key, x in scores.items() if key[0] in references
+        key: normalise(x, task_references[key[0]])
+        for key, x in scores.items()
+        if key[0] in task_references
     }
     aggregated = {
-        algorithm: [env_id for env_id, alg in normalised if alg == algorithm]
+        algorithm: [task for task, alg in normalised if alg == algorithm]
         for algorithm in algorithms
         if any(alg == algorithm for _, alg in normalised)
     }
     pairs = [
-        (first, second, [env for env, alg in scores if alg == first and (env, second) in scores])
+        (first, second, [task for task, alg in scores if alg == first and (task, second) in scores])
         for i, first in enumerate(algorithms)
         for second in algorithms[i + 1 :]
     ]
@@ -1035,36 +1286,38 @@ def analyse(
     # Every interval in one joint bootstrap: groups, then aggregates, then pairs.
     estimates = []
     for key, x in scores.items():
-        gamma = references[key[0]][1] if key[0] in references else None
+        gamma = task_references[key[0]][1] if key[0] in task_references else None
         estimates.append(([key], lambda c, x=x, g=gamma: summary_metrics([x], c, g)))
     for algorithm, covered in aggregated.items():
-        task_scores = [normalised[env_id, algorithm] for env_id in covered]
-        strata = [(env_id, algorithm) for env_id in covered]
+        task_scores = [normalised[task, algorithm] for task in covered]
+        strata = [(task, algorithm) for task in covered]
         estimates.append((strata, lambda c, ts=task_scores: summary_metrics(ts, c, 100.0)))
     for first, second, shared in pairs:
-        xs, ys = [scores[env, first] for env in shared], [scores[env, second] for env in shared]
-        strata = [(env, first) for env in shared] + [(env, second) for env in shared]
+        xs, ys = [scores[task, first] for task in shared], [scores[task, second] for task in shared]
+        strata = [(task, first) for task in shared] + [(task, second) for task in shared]
         estimates.append((strata, lambda c, xs=xs, ys=ys: improvement_probability(xs, ys, c)))
     sizes = {key: len(x) for key, x in scores.items()}
     rngs = {key: rng_for(seed, *key) for key in scores}
     results = iter(bootstrap_all(estimates, sizes, reps, rngs))
 
     groups = []
-    for (env_id, algorithm), x in scores.items():
+    for (task, algorithm), x in scores.items():
         metrics, degenerate = metric_entries(next(results))
-        group_runs = members[env_id, algorithm]
+        group_runs = members[task, algorithm]
         n_diverged = sum(run.diverged for run in group_runs)
         rates = [r.success_rate for r in group_runs if r.success_rate is not None]
         if rates:  # where the others log a success rate, a diverged run's is 0
             rates += [0.0] * n_diverged
         groups.append(
             {
-                "env_id": env_id,
+                "task": task,
+                "env_id": env_of[task],
+                "dataset": datasets[task],
                 "algorithm": algorithm,
                 "n_runs": len(x),
                 "n_unfinished": sum(run.unfinished for run in group_runs),
                 "n_diverged": n_diverged,
-                "n_diverged_left_out": left_out[env_id, algorithm],
+                "n_diverged_left_out": left_out[task, algorithm],
                 "metrics": metrics,
                 "degenerate_interval": degenerate,
                 "scale": "raw",
@@ -1077,12 +1330,12 @@ def analyse(
         aggregate.append(
             {
                 "algorithm": algorithm,
-                "n_runs": sum(len(scores[env_id, algorithm]) for env_id in covered),
+                "n_runs": sum(len(scores[task, algorithm]) for task in covered),
                 "n_unfinished": sum(
-                    run.unfinished for env_id in covered for run in members[env_id, algorithm]
+                    run.unfinished for task in covered for run in members[task, algorithm]
                 ),
                 "n_diverged": sum(
-                    run.diverged for env_id in covered for run in members[env_id, algorithm]
+                    run.diverged for task in covered for run in members[task, algorithm]
                 ),
                 "tasks": covered,
                 "metrics": metrics,
@@ -1092,9 +1345,7 @@ def analyse(
         )
     improvement = [improvement_entry(pair, next(results)) for pair in pairs]
 
-    few = [
-        f"{env_id} / {algorithm}" for (env_id, algorithm), x in scores.items() if len(x) <= FEW_RUNS
-    ]
+    few = [f"{task} / {algorithm}" for (task, algorithm), x in scores.items() if len(x) <= FEW_RUNS]
     if few:
         notes.append(
             f"{len(few)} group{'s have' if len(few) > 1 else ' has'} {FEW_RUNS} runs or fewer "
@@ -1102,28 +1353,27 @@ def analyse(
             "nothing (it equals the mean) and a bootstrap interval cannot reach past the runs' "
             "own range; more seeds give intervals that mean something"
         )
-    for env_id in tasks:
-        if env_id not in references:
-            diverged = sum(n for (env, _), n in left_out.items() if env == env_id)
-            notes.append(
-                f"{env_id} has no normalisation reference (add --random-score {env_id}=... "
-                f"--expert-score {env_id}=...): raw scores only, left out of the aggregate"
-                + (
-                    f"; {diverged} diverged run{'s' if diverged > 1 else ''} left out too (a "
-                    "diverged run counts at the random score)"
-                    if diverged
-                    else ""
-                )
+    for env_id in sorted(set(env_of.values()) - set(references)):
+        diverged = sum(n for (task, _), n in left_out.items() if env_of.get(task) == env_id)
+        notes.append(
+            f"{env_id} has no normalisation reference (add --random-score {env_id}=... "
+            f"--expert-score {env_id}=...): raw scores only, left out of the aggregate"
+            + (
+                f"; {diverged} diverged run{'s' if diverged > 1 else ''} left out too (a "
+                "diverged run counts at the random score)"
+                if diverged
+                else ""
             )
+        )
     if len({tuple(entry["tasks"]) for entry in aggregate}) > 1:
         notes.append(
             "the aggregate covers different tasks per algorithm: "
             + "; ".join(f"{e['algorithm']}: {', '.join(e['tasks'])}" for e in aggregate)
         )
-    groups.sort(key=lambda entry: (entry["env_id"], -entry["metrics"]["iqm"]["point"]))
+    groups.sort(key=lambda entry: (entry["task"], -entry["metrics"]["iqm"]["point"]))
     aggregate.sort(key=lambda entry: -entry["metrics"]["iqm"]["point"])
     profile_inputs = {
-        algorithm: [normalised[env_id, algorithm] for env_id in covered]
+        algorithm: [normalised[task, algorithm] for task in covered]
         for algorithm, covered in aggregated.items()
     }
     stats = {
@@ -1316,20 +1566,22 @@ def report(stats: dict, references: dict, reps: int, seed: int) -> str:
     """The markdown report: a table per task, the aggregate, improvement, skipped runs, notes."""
     columns = ["algorithm", "runs", "IQM [95% CI]", "mean [95% CI]", "median", "optimality gap"]
     n_runs = sum(entry["n_runs"] for entry in stats["groups"])
-    tasks = sorted({entry["env_id"] for entry in stats["groups"]})
+    tasks = sorted({entry["task"] for entry in stats["groups"]})
     parts = [
         f"## eval_stats: {n_runs} runs on {len(tasks)} task{'s' if len(tasks) > 1 else ''} "
         f"(95% stratified percentile bootstrap, {reps} reps, seed {seed})"
     ]
-    for env_id in tasks:
-        entries = [e for e in stats["groups"] if e["env_id"] == env_id]
-        reference = references.get(env_id)
+    for task in tasks:
+        entries = [e for e in stats["groups"] if e["task"] == task]
+        reference = references.get(entries[0]["env_id"])
         scale = (
             "no reference" if reference is None else f"random {reference[0]}, expert {reference[1]}"
         )
+        dataset = entries[0]["dataset"]
+        learnt_from = f", dataset {describe_dataset(dataset)}" if dataset else ""
         logged = any(e["success_rate"] is not None for e in entries)
         rows = [metric_cells(e) + ([fmt(e["success_rate"])] if logged else []) for e in entries]
-        parts.append(f"### {env_id}: raw score ({scale})")
+        parts.append(f"### {task}: raw score ({scale}){learnt_from}")
         parts.append(markdown_table(columns + (["success rate"] if logged else []), rows))
     if stats["aggregate"]:
         parts.append("### aggregate: normalised score (0 = random, 100 = expert)")
@@ -1377,16 +1629,21 @@ def write_whole(path: Path, write: Callable[[Path], object]) -> None:
 
 
 def write_scores_csv(runs: Sequence[ScoredRun], path: Path) -> None:
-    """Every run's score, the tag it came from and whether it is unfinished or diverged (1 or
-    0): itself a score table eval_stats reads, marks included."""
+    """Every run's score, the tag it came from, whether it is unfinished or diverged (1 or 0)
+    and the dataset it learnt from (its name and fingerprint, empty for a run that names none):
+    itself a score table eval_stats reads, marks and tasks included (env_id is the task as the
+    tables print it)."""
 
     def write(partial):
         with open(partial, "w", newline="") as file:
             writer = csv.writer(file)
-            writer.writerow([*CSV_COLUMNS, "tag", "unfinished", "diverged", "origin"])
-            for run in sorted(runs, key=lambda r: (r.env_id, r.algorithm, r.seed, r.origin)):
-                scored = [run.env_id, run.algorithm, run.seed, repr(run.score), run.tag]
-                writer.writerow([*scored, int(run.unfinished), int(run.diverged), run.origin])
+            header = [*CSV_COLUMNS, "tag", "unfinished", "diverged", "dataset", "fingerprint"]
+            writer.writerow([*header, "origin"])
+            for run in sorted(runs, key=lambda r: (r.task, r.algorithm, r.seed, r.origin)):
+                scored = [run.task, run.algorithm, run.seed, repr(run.score), run.tag]
+                marks = [int(run.unfinished), int(run.diverged)]
+                dataset = [run.dataset or "", run.fingerprint or ""]
+                writer.writerow([*scored, *marks, *dataset, run.origin])
 
     write_whole(path, write)
 
@@ -1537,9 +1794,10 @@ def plot_profile(profile: dict, path: Path, colors: dict) -> Path:
 
 
 def plot_learning_curves(
-    env_id: str, tag: str, panels_by_algorithm: dict, path: Path, colors: dict
+    task: str, tag: str, panels_by_algorithm: dict, path: Path, colors: dict, steps: str
 ) -> Path:
-    """Per algorithm: the tag against environment steps (and against the fraction of the run)."""
+    """Per algorithm: the tag against steps (environment steps, or an offline run's updates),
+    and against the fraction of the run."""
     n_panels = len(next(iter(panels_by_algorithm.values()))[0])
     figure, axes = new_figure(n_panels, 6.5 * n_panels - 1, 4.2)
     smoothed = f", {SMOOTH_EPISODES}-episode mean" if tag == TRAIN_TAG else ""
@@ -1554,7 +1812,7 @@ def plot_learning_curves(
             for i, line in enumerate(lines):
                 label = f"{algorithm} ({shown})" if i == 0 else "_nolegend_"
                 draw_band(ax, *line, colors[algorithm], label)
-    xlabels = ["environment steps", "fraction of the run"][:n_panels]
+    xlabels = [steps, "fraction of the run"][:n_panels]
     for ax, xlabel in zip(axes, xlabels, strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(tag)
@@ -1566,8 +1824,9 @@ def plot_learning_curves(
         for lines in panels
         for line in lines
     )
-    bands = " (bands: 95% bootstrap CI of the IQM)" if banded else ""
-    figure.suptitle(f"{env_id}: learning curves{bands}")
+    # On a line of its own: a task named with its dataset fills a one-panel figure's width.
+    bands = "\n(bands: 95% bootstrap CI of the IQM)" if banded else ""
+    figure.suptitle(f"{task}: learning curves{bands}")
     return save(figure, path)
 
 
@@ -1580,13 +1839,13 @@ def draw(job: tuple) -> Path:
     return plot(*args)
 
 
-def unshared_curve_note(env_id: str, algorithm: str, runs: Sequence[ScoredRun]) -> str:
+def unshared_curve_note(task: str, algorithm: str, runs: Sequence[ScoredRun], steps: str) -> str:
     """Why an algorithm's learning curve against steps shows its runs one by one: the run
     that ends first and the one that starts last."""
     ends = min(runs, key=lambda run: run.curve[0][-1])
     starts = max(runs, key=lambda run: run.curve[0][0])
     return (
-        f"{env_id} / {algorithm}: no environment step is logged by all {len(runs)} runs "
+        f"{task} / {algorithm}: no {steps.removesuffix('s')} is logged by all {len(runs)} runs "
         f"({ends.origin} ends at step {ends.curve[0][-1]}, {starts.origin} starts at step "
         f"{starts.curve[0][0]}), so its learning curve against steps draws each run on its own "
         "instead of their IQM"
@@ -1614,26 +1873,38 @@ def plot_jobs(
                 (stats["aggregate"], title, out_dir / "interval_estimates.png", colors),
             )
         )
-    for env_id in sorted({run.env_id for run in runs}):
-        entries = [e for e in stats["groups"] if e["env_id"] == env_id]
-        path = out_dir / f"interval_estimates_{file_safe(env_id)}.png"
-        title = f"{env_id}: raw score, 95% bootstrap CIs"
+    for task in sorted({run.task for run in runs}):
+        entries = [e for e in stats["groups"] if e["task"] == task]
+        path = out_dir / f"interval_estimates_{file_safe(task)}.png"
+        title = f"{task}: raw score, 95% bootstrap CIs"
         jobs.append((plot_intervals, (entries, title, path, colors)))
-        with_curves = [run for run in runs if run.env_id == env_id and run.curve is not None]
+        of_task = [run for run in runs if run.task == task]
+        with_curves = [run for run in of_task if run.curve is not None]
+        # A task's runs are all offline (they name its dataset) or none: one kind of step.
+        steps = UPDATES_AXIS if with_curves and with_curves[0].fingerprint else STEPS_AXIS
+        # Drawn beside runs with curves, runs without one (an older offline run beside online
+        # ones: no charts/episodic_return) would be missed without a word.
+        without = [run for run in of_task if run.curve is None and run.curve_tag]
+        if with_curves and without and notes is not None:
+            tags = " or ".join(sorted({run.curve_tag for run in without}))
+            notes.append(
+                f"{task}: {len(without)} run{'s log' if len(without) > 1 else ' logs'} no {tags}, "
+                "left out of its learning curves: " + ", ".join(run.origin for run in without)
+            )
         fraction = len({run.curve[0][-1] for run in with_curves}) > 1  # runs differ in length
         panels = {}
         for algorithm in sorted({run.algorithm for run in with_curves}):
             members = [run for run in with_curves if run.algorithm == algorithm]
-            rng = rng_for(seed, "curve", env_id, algorithm)
+            rng = rng_for(seed, "curve", task, algorithm)
             smooth = with_curves[0].curve_tag == TRAIN_TAG
             shown = learning_curves([run.curve for run in members], rng, smooth, fraction)
             panels[algorithm] = (shown, len(members))
             if len(shown[0]) > 1 and notes is not None:
-                notes.append(unshared_curve_note(env_id, algorithm, members))
+                notes.append(unshared_curve_note(task, algorithm, members, steps))
         if panels:
-            path = out_dir / f"learning_curves_{file_safe(env_id)}.png"
+            path = out_dir / f"learning_curves_{file_safe(task)}.png"
             tag = with_curves[0].curve_tag
-            jobs.append((plot_learning_curves, (env_id, tag, panels, path, colors)))
+            jobs.append((plot_learning_curves, (task, tag, panels, path, colors, steps)))
     if stats["performance_profile"]:
         path = out_dir / "performance_profile.png"
         jobs.append((plot_profile, (stats["performance_profile"], path, colors)))

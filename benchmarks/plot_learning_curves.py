@@ -7,7 +7,11 @@ axis. An input is a folder of runs in any layout eval_stats.py finds (this proje
 CleanRL's `{env_id}__{exp_name}__{seed}__{time}`, SB3's `{tensorboard_log}/{tb_log_name}_{n}`),
 optionally with `=TAG`. Every algorithm found is one curve: the IQM across its seeds on a
 common grid of steps that every seed covers, with a 95% bootstrap band (eval_stats.py's
-`learning_curves`); one seed, or seeds that share no steps, are drawn one by one.
+`learning_curves`); one seed, or seeds that share no steps, are drawn one by one. Runs of one
+algorithm on different datasets (an offline run's text summary `dataset`) are curves of their
+own, labelled with the dataset. An offline run's steps are updates, an online run's
+environment steps: a picture has one x axis, so where the inputs hold both, the offline runs
+are left out, in one printed line that names them and their algorithms.
 
     python benchmarks/plot_learning_curves.py runs/hopper sb3_logs/Hopper-v5=rollout/ep_rew_mean \\
         --env-id Hopper-v5 --out docs/hopper_learning_curves.png
@@ -38,11 +42,11 @@ class Args:
     title: str | None = None
     """the picture's title (default: the env id and the budget)"""
     max_steps: int | None = None
-    """draw only the points up to this env step (default: all of them)"""
+    """draw only the points up to this step (env step, or update) (default: all of them)"""
     ylabel: str = "episode return"
     """the y axis's label"""
-    xlabel: str = "environment steps"
-    """the x axis's label (the offline scripts' steps are updates)"""
+    xlabel: str | None = None
+    """the x axis's label (default: "updates" for offline runs, else "environment steps")"""
     reference: Annotated[tuple[str, ...], tyro.conf.arg(metavar="NAME=VALUE ...")] = ()
     """horizontal reference lines, e.g. a dataset's mean episode return"""
     out: str = "learning_curves.png"
@@ -52,8 +56,9 @@ class Args:
 
 
 def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
-    """(label, tag) -> [(steps, values) per seed], and lines saying what was left out."""
-    groups, notes = {}, []
+    """(algorithm, tag, dataset fingerprint or None) -> [(steps, values) per seed], the names
+    of each fingerprint's dataset, and lines saying what was left out."""
+    groups, names, notes = {}, {}, []
     for given in inputs:
         folder, _, tag = given.partition("=")
         tag = tag or default_tag
@@ -65,7 +70,8 @@ def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
             if algorithms and run.algorithm not in algorithms:
                 continue
             try:
-                scalars = eval_stats.read_run_scalars(run.path, notes)
+                log = eval_stats.read_run(run.path, notes)
+                scalars, record = log.scalars, eval_stats.dataset_record(log.texts)
             except (LookupError, eval_stats.CorruptEventFile, OSError) as error:
                 notes.append(f"{run.path}: left out ({error})")
                 continue
@@ -79,21 +85,55 @@ def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
                 if not kept.any():
                     notes.append(f"{run.path}: left out (no {tag} point by step {max_steps:,})")
                     continue
-            groups.setdefault((run.algorithm, tag), []).append((steps, values))
+            fingerprint = record and record[1]
+            if record:
+                names.setdefault(fingerprint, set()).add(record[0])
+            groups.setdefault((run.algorithm, tag, fingerprint), []).append((steps, values))
     if not groups:
         raise SystemExit(f"error: no {env_id} runs with the tags asked for in {', '.join(inputs)}")
-    return groups, notes
+    return groups, names, notes
+
+
+def one_axis(groups):
+    """The groups one x axis can hold: all of them where they are all offline (updates) or all
+    online (environment steps); else the online ones, and a line naming the offline ones."""
+    offline = {key: curves for key, curves in groups.items() if key[2] is not None}
+    if not offline or len(offline) == len(groups):
+        return groups, None
+    algorithms = sorted({key[0] for key in offline})
+    line = (
+        f"left out {sum(map(len, offline.values()))} offline runs ({', '.join(algorithms)}): "
+        "their steps are updates, the others' environment steps, and a picture has one x axis; "
+        "--algorithms " + " ".join(algorithms) + " draws them in one of their own"
+    )
+    return {key: curves for key, curves in groups.items() if key[2] is None}, line
+
+
+def curve_labels(groups, names):
+    """A legend label per group: the algorithm, with the tag where the algorithm is drawn with
+    several, and the dataset where it learnt from several."""
+    datasets = eval_stats.dataset_labels(names)
+    labels = {}
+    for algorithm, tag, fingerprint in groups:
+        same = [key for key in groups if key[0] == algorithm]
+        label = algorithm + (f" {tag}" if len({key[1] for key in same}) > 1 else "")
+        if len({key[2] for key in same}) > 1:
+            label += f" [{datasets.get(fingerprint, eval_stats.NO_DATASET)}]"
+        labels[algorithm, tag, fingerprint] = label
+    return labels
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args, description=__doc__)
     if args.max_steps is not None and args.max_steps < 1:
         raise SystemExit("error: --max-steps must be at least 1")
-    groups, notes = curves_of(args.inputs, args.env_id, args.tag, args.algorithms, args.max_steps)
-    labels = {
-        key: key[0] if [k[0] for k in groups].count(key[0]) == 1 else " ".join(key)
-        for key in groups
-    }
+    groups, names, notes = curves_of(
+        args.inputs, args.env_id, args.tag, args.algorithms, args.max_steps
+    )
+    groups, left_out = one_axis(groups)
+    offline = any(key[2] is not None for key in groups)
+    unit = "updates" if offline else "steps"
+    labels = curve_labels(groups, names)
     colors = eval_stats.algorithm_colors(labels.values())
     figure, (ax,) = eval_stats.new_figure(1, 7.5, 4.6)
     longest = 0
@@ -115,8 +155,8 @@ if __name__ == "__main__":
         longest = max(longest, last_step)
         final = lines[0][1][-1] if len(lines) == 1 else None
         print(
-            f"{label}: {tag}, {len(curves)} run{'s' * (len(curves) > 1)}, steps up to {last_step:,}"
-            + ("" if final is None else f", last point {final:.1f}")
+            f"{label}: {tag}, {len(curves)} run{'s' * (len(curves) > 1)}, "
+            f"{unit} up to {last_step:,}" + ("" if final is None else f", last point {final:.1f}")
         )
     for item in args.reference:
         name, _, value = item.rpartition("=")
@@ -128,14 +168,14 @@ if __name__ == "__main__":
             raise SystemExit(f"error: --reference {item!r}: expected NAME=VALUE")
         ax.annotate(name, (0, float(value)), xycoords=("axes fraction", "data"), fontsize=7,
                     xytext=(3, 2), textcoords="offset points")  # fmt: skip
-    ax.set_xlabel(args.xlabel)
+    ax.set_xlabel(args.xlabel or (eval_stats.UPDATES_AXIS if offline else eval_stats.STEPS_AXIS))
     ax.set_ylabel(args.ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     figure.suptitle(
-        args.title or f"{args.env_id}, {longest:,} steps: learning curves (bands: 95% CI)"
+        args.title or f"{args.env_id}, {longest:,} {unit}: learning curves (bands: 95% CI)"
     )
     eval_stats.save(figure, Path(args.out))
-    for note in notes:
+    for note in notes + ([left_out] if left_out else []):
         print(f"note: {note}")
     print(f"wrote {args.out}")

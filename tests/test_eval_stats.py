@@ -606,7 +606,8 @@ def test_cli_normalised_aggregate(cli_run):
 
 def test_cli_csv_table_and_plots(cli_run):
     rows, stdout, out = cli_run["rows"], cli_run["stdout"], cli_run["out"]
-    assert ",".join(rows[0]) == "env_id,algorithm,seed,score,tag,unfinished,diverged,origin"
+    header = "env_id,algorithm,seed,score,tag,unfinished,diverged,dataset,fingerprint,origin"
+    assert ",".join(rows[0]) == header
     scored = sum(len(s) for s in EVAL_SCORES.values()) + 3 + 1 + 1  # qlearning, truncated, copy
     assert len(rows) == scored
     hopper = [r for r in rows if r["env_id"] == "Hopper-v5"]
@@ -1281,3 +1282,195 @@ def test_a_cut_event_file_is_an_unfinished_run(tmp_path):
     assert [entry["run_dir"] for entry in skipped] == [str(cut)]
     scored, _, _ = es.collect_runs(found, tag="eval/episodic_return", include_unfinished_runs=True)
     assert [run.unfinished for run in scored].count(True) == 1
+
+
+# --- offline runs: the dataset is part of the task ------------------------------------------
+
+MEDIUM, REPLAY = "0123456789abcdef", "fedcba9876543210"  # fingerprints of two contents
+
+
+def write_offline_run(root, algorithm, seed, dataset, eval_returns=(), greedy_returns=()):
+    """A run folder as the offline scripts write it: the dataset record at step 0 (dataset =
+    (name, fingerprint), or None for a run older than the record), its interval evaluations
+    (charts/greedy_return every 1,000 updates) and, finished, its final evaluation."""
+    run_dir = Path(root) / f"Hopper-v5__{algorithm}__{seed}__{1700000000 + seed}"
+    writer = SummaryWriter(str(run_dir))
+    if dataset is not None:
+        writer.add_text("dataset", f"{dataset[0]} sha256:{dataset[1]}")
+    for index, value in enumerate(greedy_returns):
+        writer.add_scalar("charts/greedy_return", value, 1000 * (index + 1))
+    for episode, value in enumerate(eval_returns):
+        writer.add_scalar("eval/episodic_return", value, episode)
+    writer.close()
+    return run_dir
+
+
+def test_the_dataset_record_is_read_from_the_text_summary(tmp_path):
+    run = write_offline_run(tmp_path, "td3_bc", 0, ("/data/hopper-medium.pkl", MEDIUM), [900.0])
+    log = es.read_run(run, [])
+    assert es.dataset_record(log.texts) == ("/data/hopper-medium.pkl", MEDIUM)
+    assert log.scalars["eval/episodic_return"][1].tolist() == [900.0]
+    assert es.dataset_record({}) is None  # an online run
+    # The Decision Transformer's older text is no record; two contents in one run are refused.
+    assert es.dataset_record({"dataset": ["/data/x.pkl: 2 trajectories"]}) is None
+    with pytest.raises(LookupError, match="its event files name 2 datasets"):
+        es.dataset_record({"dataset": [f"a.pkl sha256:{MEDIUM}", f"a.pkl sha256:{REPLAY}"]})
+    # Task labels: the base name; two contents under one base name: the fingerprints' digits.
+    labels = es.dataset_labels(
+        {MEDIUM: {"/data/hopper-medium.pkl", "/copy/m.pkl"}, REPLAY: {"mujoco/hopper/medium-v0"}}
+    )
+    assert labels == {MEDIUM: "hopper-medium.pkl", REPLAY: "medium-v0"}
+    twins = es.dataset_labels({MEDIUM: {"/a/hopper.pkl"}, "0123456700000000": {"/b/hopper.pkl"}})
+    assert twins == {
+        MEDIUM: "hopper.pkl sha256:012345678",  # 8 digits would not tell them apart
+        "0123456700000000": "hopper.pkl sha256:012345670",
+    }
+
+
+@pytest.fixture(scope="module")
+def offline_runs(tmp_path_factory):
+    """td3_bc on two datasets (one of them under two names), an online run of the same env."""
+    root = tmp_path_factory.mktemp("offline") / "runs"
+    for seed, score in enumerate([900.0, 910.0]):
+        write_offline_run(root / "medium", "td3_bc", seed, ("/data/hopper-medium.pkl", MEDIUM),
+                          [score], [800.0, 850.0])  # fmt: skip
+    # The same content copied under another name: the same task.
+    write_offline_run(root / "copy", "td3_bc", 2, ("/copy/medium-copy.pkl", MEDIUM), [920.0],
+                      [800.0, 860.0])  # fmt: skip
+    for seed, score in enumerate([1000.0, 1100.0, 1200.0]):
+        write_offline_run(root / "replay", "td3_bc", seed, ("/data/hopper-replay.pkl", REPLAY),
+                          [score], [700.0, 750.0])  # fmt: skip
+    write_run(root / "online", "Hopper-v5", "ppo_continuous_action", 0, [1500.0], [10.0] * 3)
+    return root
+
+
+def test_runs_on_two_datasets_are_two_tasks(offline_runs, tmp_path):
+    out = tmp_path / "out"
+    result = cli_in_process(offline_runs, "--no-plots", "--reps", 10, "--out", out)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    rows = {(g["task"], g["algorithm"]): g for g in stats["groups"]}
+    medium, replay = "Hopper-v5 [hopper-medium.pkl]", "Hopper-v5 [hopper-replay.pkl]"
+    assert set(rows) == {
+        (medium, "td3_bc"),
+        (replay, "td3_bc"),
+        ("Hopper-v5 [no dataset record]", "ppo_continuous_action"),
+    }
+    assert rows[medium, "td3_bc"]["n_runs"] == 3  # two names, one content: pooled
+    assert rows[medium, "td3_bc"]["metrics"]["mean"]["point"] == pytest.approx(910.0)
+    assert rows[medium, "td3_bc"]["dataset"] == {
+        "names": ["/copy/medium-copy.pkl", "/data/hopper-medium.pkl"],
+        "sha256": MEDIUM,
+    }
+    assert rows[replay, "td3_bc"]["n_runs"] == 3 and rows[replay, "td3_bc"]["env_id"] == "Hopper-v5"
+    (aggregate,) = [entry for entry in stats["aggregate"] if entry["algorithm"] == "td3_bc"]
+    assert aggregate["tasks"] == [medium, replay] and aggregate["n_runs"] == 6
+    assert (
+        f"### {medium}: raw score (random -20.272305, expert 3234.3), dataset "
+        f"/copy/medium-copy.pkl = /data/hopper-medium.pkl (sha256:{MEDIUM})"
+    ) in result.stdout
+    (split,) = [note for note in stats["notes"] if "different data" in note]
+    assert split.startswith("Hopper-v5: its runs learnt from different data, each dataset a task")
+    assert f"{replay} is /data/hopper-replay.pkl (sha256:{REPLAY})" in split
+    assert any(note.startswith(f"{medium}: one dataset under 2 names") for note in stats["notes"])
+    with open(out / "scores.csv") as file:
+        written = list(csv.DictReader(file))
+    assert {(r["env_id"], r["dataset"], r["fingerprint"]) for r in written} == {
+        (medium, "/data/hopper-medium.pkl", MEDIUM),
+        (medium, "/copy/medium-copy.pkl", MEDIUM),
+        (replay, "/data/hopper-replay.pkl", REPLAY),
+        ("Hopper-v5 [no dataset record]", "", ""),
+    }
+    # scores.csv read back makes the same tasks.
+    runs = es.read_score_table(out / "scores.csv", None, None)
+    again, _ = es.analyse(runs, es.parse_references([], []), 10, 1)
+    assert [(g["task"], g["n_runs"]) for g in again["groups"]] == [
+        (g["task"], g["n_runs"]) for g in stats["groups"]
+    ]
+
+
+def test_a_score_table_row_joins_the_task_it_names_and_never_guesses(offline_runs, tmp_path):
+    reference = tmp_path / "ref.csv"
+    reference.write_text("env_id,algorithm,seed,score\nHopper-v5,dataset mean,0,849.4\n")
+    out = ["--no-plots", "--reps", 10, "--out", tmp_path / "out"]
+    guess = cli_in_process(offline_runs, reference, *out)
+    assert_user_error(
+        guess,
+        f"error: {reference} line 2: Hopper-v5 could be Hopper-v5 [hopper-medium.pkl] or "
+        "Hopper-v5 [hopper-replay.pkl] or Hopper-v5 [no dataset record]: write the task",
+    )
+    # Named as the tables print it, it joins that task.
+    reference.write_text(
+        "env_id,algorithm,seed,score\nHopper-v5 [hopper-medium.pkl],dataset mean,0,849.4\n"
+    )
+    result = cli_in_process(offline_runs, reference, *out)
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    (mean,) = [g for g in stats["groups"] if g["algorithm"] == "dataset mean"]
+    assert mean["task"] == "Hopper-v5 [hopper-medium.pkl]" and mean["dataset"]["sha256"] == MEDIUM
+    # An env whose runs share one dataset keeps its id as the task; its table names the data,
+    # and a row naming only the env id joins it (the offline page's ref_medium.csv).
+    reference.write_text("env_id,algorithm,seed,score\nHopper-v5,dataset mean,0,849.4\n")
+    result = cli_in_process(offline_runs / "medium", reference, *out)
+    assert result.returncode == 0, result.stderr
+    assert (
+        "### Hopper-v5: raw score (random -20.272305, expert 3234.3), dataset "
+        f"/data/hopper-medium.pkl (sha256:{MEDIUM})"
+    ) in result.stdout
+    assert "| td3_bc | 2 |" in result.stdout and "| dataset mean | 1 |" in result.stdout
+    assert "- 1 score-table row naming only Hopper-v5 joined its one task, on /data/hopper" in (
+        result.stdout
+    )
+
+
+def test_an_interrupted_offline_run_is_unfinished(tmp_path):
+    """Killed before its final evaluation: interval evaluations, no eval/episodic_return."""
+    runs = tmp_path / "runs"
+    medium = ("/data/hopper-medium.pkl", MEDIUM)
+    for seed, score in enumerate([900.0, 910.0]):
+        write_offline_run(runs, "td3_bc", seed, medium, [score], [800.0, 850.0])
+    killed = write_offline_run(runs, "td3_bc", 2, medium, (), [600.0, 700.0])
+    result = cli_in_process(runs, "--no-plots", "--reps", 10)
+    assert result.returncode == 0, result.stderr
+    assert "| td3_bc | 2 |" in result.stdout
+    assert (
+        "- 1 unfinished run (no eval/episodic_return: killed or partial?), left out; "
+        f"--include-unfinished-runs scores them from what they logged, marked: {killed}"
+    ) in result.stdout
+    result = cli_in_process(runs, "--no-plots", "--reps", 10, "--include-unfinished-runs")
+    assert result.returncode == 0, result.stderr
+    stats = json.loads((runs / "_stats" / "stats.json").read_text())
+    (td3_bc,) = stats["groups"]
+    assert td3_bc["n_runs"] == 3 and td3_bc["n_unfinished"] == 1 and not stats["skipped"]
+    assert td3_bc["metrics"]["mean"]["point"] == pytest.approx((900 + 910 + 700) / 3)
+    assert "| td3_bc | 3 (1 unfinished) |" in result.stdout
+    (note,) = [note for note in stats["notes"] if "unfinished" in note]
+    assert note.startswith("1 unfinished runs (no eval/episodic_return: killed or partial?) are")
+    assert "last interval evaluation (offline runs), charts/greedy_return" in note
+    with open(runs / "_stats" / "scores.csv") as file:
+        (row,) = [row for row in csv.DictReader(file) if row["origin"] == str(killed)]
+    assert (row["tag"], row["unfinished"], row["score"]) == ("charts/greedy_return", "1", "700.0")
+
+
+def test_offline_learning_curves_are_drawn_against_updates(offline_runs, tmp_path, monkeypatch):
+    # An offline run older than the record beside the online one: not drawn, and said so.
+    older = write_offline_run(tmp_path / "older", "iql", 0, None, [500.0], [400.0])
+    found = es.find_runs([str(offline_runs), str(tmp_path / "older")], tmp_path / "_stats")
+    runs, _, _ = es.collect_runs(found)
+    stats, _ = es.analyse(runs, es.parse_references([], []), 10, 1)
+    notes = []
+    figures = {}
+    monkeypatch.setattr(es, "save", lambda figure, path: figures.setdefault(path.name, figure))
+    for job in es.plot_jobs(stats, runs, tmp_path, 1, notes):
+        es.draw(job)
+    medium = figures["learning_curves_Hopper-v5__hopper-medium.pkl_.png"]
+    assert medium.axes[0].get_xlabel() == "updates"
+    assert medium.axes[0].get_ylabel() == "charts/greedy_return"
+    (line,) = medium.axes[0].get_lines()
+    assert line.get_label() == "td3_bc (IQM of 3 seeds)" and line.get_xdata()[-1] <= 2000
+    online = figures["learning_curves_Hopper-v5__no_dataset_record_.png"]
+    assert online.axes[0].get_xlabel() == "environment steps"
+    assert notes == [
+        "Hopper-v5 [no dataset record]: 1 run logs no charts/episodic_return, left out of its "
+        f"learning curves: {older}"
+    ]

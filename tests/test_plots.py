@@ -10,9 +10,12 @@ CURVES = "benchmarks/plot_learning_curves.py"
 CONDITIONING = "benchmarks/plot_dt_conditioning.py"
 
 
-def write_run(folder, scalars):
-    """A run folder holding tag -> [(step, value)] scalars."""
+def write_run(folder, scalars, dataset=None):
+    """A run folder holding tag -> [(step, value)] scalars; an offline run's record of its
+    dataset ("NAME sha256:FINGERPRINT") where given."""
     writer = SummaryWriter(str(folder))
+    if dataset is not None:
+        writer.add_text("dataset", dataset)
     for tag, points in scalars.items():
         for step, value in points:
             writer.add_scalar(tag, value, step)
@@ -69,6 +72,35 @@ def test_learning_curves_draw_each_input_with_its_own_tag(runs, tmp_path):
     assert "PPO: rollout/ep_rew_mean, 2 runs, steps up to 800, last point 50.0" in result.stdout
     assert "CartPole" not in result.stdout  # another env's run is not drawn
     assert re.search(r"__9__100: left out \(no charts/episodic_return scalars\)", result.stdout)
+
+
+def test_offline_runs_are_never_drawn_on_an_axis_of_environment_steps(tmp_path):
+    """Online runs' steps are environment steps, offline runs' updates: one axis holds one."""
+    runs = tmp_path / "runs"
+    online = {"charts/greedy_return": [(step, 100.0) for step in range(0, 50001, 10000)]}
+    offline = {"charts/greedy_return": [(step, 500.0) for step in range(1000, 5001, 1000)]}
+    datasets = {"medium": "0123456789abcdef", "replay": "fedcba9876543210"}
+    for seed in range(2):  # ppo's interval evaluations at env steps; td3_bc's at updates
+        write_run(runs / f"Hopper-v5__ppo_continuous_action__{seed}__1", online)
+        for name, fingerprint in datasets.items():  # td3_bc on two datasets: two curves
+            record = f"/data/hopper-{name}.pkl sha256:{fingerprint}"
+            write_run(runs / name / f"Hopper-v5__td3_bc__{seed}__1", offline, record)
+    out = ["--tag", "charts/greedy_return", "--out", str(tmp_path / "curves.png")]
+    mixed = run_in_process(CURVES, str(runs), *out, check=False)
+    assert mixed.returncode == 0, mixed.stderr
+    assert "ppo_continuous_action: charts/greedy_return, 2 runs, steps up to 50,000" in mixed.stdout
+    assert "td3_bc:" not in mixed.stdout
+    assert (
+        "note: left out 4 offline runs (td3_bc): their steps are updates, the others' environment "
+        "steps, and a picture has one x axis; --algorithms td3_bc draws them in one of their own"
+    ) in mixed.stdout
+    offline = run_in_process(CURVES, str(runs), *out, "--algorithms", "td3_bc", check=False)
+    assert offline.returncode == 0, offline.stderr
+    for name in datasets:
+        assert (
+            f"td3_bc [hopper-{name}.pkl]: charts/greedy_return, 2 runs, updates up to 5,000"
+        ) in offline.stdout
+    assert "left out" not in offline.stdout
 
 
 def test_learning_curves_without_matching_runs_is_one_error_line(runs, tmp_path):
