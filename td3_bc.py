@@ -25,7 +25,7 @@ import time
 import zipfile
 from dataclasses import dataclass
 from importlib.util import find_spec
-from typing import Annotated
+from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -101,11 +101,16 @@ class Args:
     """whether to save the actor's and the critics' state_dict (agent.pt) into the run folder"""
     load_model: str | None = None
     """path of a saved agent.pt to evaluate, instead of training (no --dataset needed)"""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """bf16 autocast of the updates' matmuls or plain fp32; auto: bf16 where bf16 is native"""
     runs_dir: str = "runs"
     """the folder that holds the run folders"""
 
 
 LOG_EVERY = 1000  # updates between logged losses (the last update's)
+# CPU features that multiply bf16 matrices in hardware (torch.cpu.get_capabilities() names):
+# without one, oneDNN emulates bf16 and autocast is slower than fp32, 12x on an AVX2-only EPYC.
+NATIVE_BF16 = {"amx_bf16": "AMX-BF16", "avx512_bf16": "AVX512-BF16", "bf16": "Arm BF16"}
 
 
 def check_args(args: Args) -> None:
@@ -177,7 +182,8 @@ class Actor(nn.Module):
         self.register_buffer("action_bias", (high + low) / 2)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.network(obs.float())) * self.action_scale + self.action_bias
+        hidden = self.network[:-1](obs.float())
+        return torch.tanh(in_fp32(self.network[-1], hidden)) * self.action_scale + self.action_bias
 
 
 class TwinCritic(nn.Module):
@@ -201,9 +207,40 @@ class TwinCritic(nn.Module):
         x = torch.cat([obs.float(), actions], dim=-1).expand(critics, -1, -1)
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(bias[:critics], x, weight[:critics])
-            x = x if i == last else F.relu(x)
+            if i == last:  # the values themselves in fp32
+                x = in_fp32(torch.baddbmm, bias[:critics], x, weight[:critics])
+            else:
+                x = F.relu(torch.baddbmm(bias[:critics], x, weight[:critics]))
         return x.squeeze(-1)
+
+
+def in_fp32(function, *inputs: torch.Tensor) -> torch.Tensor:
+    """function(*inputs) in fp32 under bf16 autocast, for a network's output layer: bf16 keeps
+    8 significant bits, so a Q of 300 would move in steps of 2 and finer TD errors be lost."""
+    with torch.autocast(inputs[0].device.type, enabled=False):
+        return function(*(x.float() for x in inputs))
+
+
+def native_bf16(device: torch.device) -> str | None:
+    """What multiplies bf16 matrices in hardware on this device, or None where nothing does."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device) if torch.cuda.is_bf16_supported() else None
+    capabilities = torch.cpu.get_capabilities()
+    found = [name for feature, name in NATIVE_BF16.items() if capabilities.get(feature)]
+    return ", ".join(found) or None
+
+
+def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
+    """The precision to train in, and why, as printed and logged: auto is bf16 only where bf16
+    matmuls are native; elsewhere bf16 autocast is emulated, far slower than fp32."""
+    native = native_bf16(device)
+    where = "this GPU" if device.type == "cuda" else "this CPU"
+    if precision != "auto":
+        slow = "" if precision == "fp32" or native else f"; {where} has no native bf16: slow"
+        return precision, f"--precision {precision}{slow}"
+    if native:
+        return "bf16", f"auto: {where} has native bf16 ({native})"
+    return "fp32", f"auto: {where} has no native bf16 ({', '.join(NATIVE_BF16.values())})"
 
 
 def sampling_rng(seed: int) -> np.random.Generator:
@@ -356,6 +393,7 @@ if __name__ == "__main__":
     check_args(args)
     torch.set_num_threads(1)  # the networks are tiny: extra threads cost more than they give
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    precision, precision_reason = resolve_precision(args.precision, device)
     if args.capture_video:  # MuJoCo reads it when first imported: render off-screen, no display
         os.environ.setdefault("MUJOCO_GL", "egl")
     eval_env = make_env(args.env_id, args.max_episode_steps)
@@ -482,6 +520,7 @@ if __name__ == "__main__":
             shutil.rmtree(run_dir)
         raise line from None
     print(f"logging to {run_dir} (tensorboard --logdir {args.runs_dir})", flush=True)
+    print(f"precision {precision} ({precision_reason})")
     if args.load_model is None:
         print(
             f"dataset {args.dataset}: {len(data_returns)} trajectories, {len(data['rewards'])} "
@@ -491,9 +530,10 @@ if __name__ == "__main__":
         writer.add_text("dataset", f"{args.dataset} sha256:{fingerprint}")  # eval_stats reads it
     elif args.dataset != Args.dataset or args.total_updates != Args.total_updates:
         print("note: --load-model evaluates the saved model: --dataset and --total-updates unread")
+    hyperparameters = {**vars(args), "precision": f"{precision} ({precision_reason})"}
     writer.add_text(
         "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items()),
     )
     # TensorBoard's add_scalar takes about 50 us, as long as a tenth of an update, so scalars
     # wait in a list, written at each progress report and at least every 5 s of training;
@@ -540,7 +580,8 @@ if __name__ == "__main__":
         while args.load_model is None and global_step < args.total_updates:
             global_step += 1
             batch = sample(data, rng, args.batch_size)
-            update = td3_bc_update(agent, target_agent, optimizers, batch, global_step, args)
+            with torch.autocast(device.type, torch.bfloat16, enabled=precision == "bf16"):
+                update = td3_bc_update(agent, target_agent, optimizers, batch, global_step, args)
             losses = {**losses, **update}  # the actor's loss of its last update too
             if global_step % LOG_EVERY == 0 or global_step == args.total_updates:
                 scalars += [(tag, value.item(), global_step) for tag, value in losses.items()]
@@ -639,6 +680,6 @@ if __name__ == "__main__":
     eval_env.close()
     if args.track:
         wandb.finish()
-    summary.update(train_seconds=train_seconds, updates=global_step)
+    summary.update(train_seconds=train_seconds, updates=global_step, precision=precision)
     pairs = [f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
     print("summary", *pairs, f"run_dir={run_dir}")

@@ -87,7 +87,8 @@ def parse_summary(stdout: str) -> dict:
     assert last.startswith("summary "), f"last line is not a summary: {last!r}"
     pairs = dict(item.split("=", 1) for item in last.split()[1:])
     assert list(pairs)[-1] == "run_dir", "run_dir must come last"
-    return {k: v if k == "run_dir" else float(v) for k, v in pairs.items()}
+    words = ("run_dir", "precision")  # the values that are no numbers
+    return {k: v if k in words else float(v) for k, v in pairs.items()}
 
 
 def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:

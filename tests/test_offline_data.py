@@ -14,12 +14,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from minari import create_dataset_from_buffers
 from minari.data_collector.episode_buffer import EpisodeBuffer
 from scripttools import assert_user_error, read_scalars, run_in_process
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
+import td3_bc
 
 MINARI_ID = "test/hopper/tiny-v0"
 # (steps, how the episode ended): a time-limit cut is a truncation, never a termination
@@ -412,3 +414,33 @@ def test_a_bc_model_reloads_with_alpha_0_and_says_what_it_ignores(tmp_path):
     )  # fmt: skip
     assert "--dataset and --total-updates unread" in again.stdout
     assert again.summary["eval_mean_return"] == trained.summary["eval_mean_return"]
+
+
+@pytest.mark.parametrize("script", ["td3_bc", "iql"])
+def test_auto_precision_is_bf16_only_where_bf16_is_native(script, monkeypatch):
+    module = __import__(script)
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx2": True})
+    assert module.resolve_precision("auto", cpu)[0] == "fp32"
+    assert module.resolve_precision("bf16", cpu) == (
+        "bf16", "--precision bf16; this CPU has no native bf16: slow"
+    )  # fmt: skip
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": True})
+    assert module.resolve_precision("auto", cpu) == (
+        "bf16", "auto: this CPU has native bf16 (AVX512-BF16)"
+    )  # fmt: skip
+    assert module.resolve_precision("fp32", cpu) == ("fp32", "--precision fp32")
+
+
+def test_bf16_keeps_the_outputs_in_fp32_and_the_run_says_its_precision(tmp_path):
+    critic = td3_bc.TwinCritic(gym.spaces.Box(-1, 1, (11,)), gym.spaces.Box(-1, 1, (3,)), (8,))
+    obs, actions = torch.randn(5, 11), torch.rand(5, 3)
+    with torch.autocast("cpu", torch.bfloat16):
+        q_values = critic(obs, actions)
+    assert q_values.dtype == torch.float32 and q_values.shape == (2, 5)
+    path = write_pickle(tmp_path / "data.pkl", d4rl_trajectories())
+    result = run_in_process(
+        "iql.py", "--dataset", path, "--total-updates", "4", "--precision", "bf16", *TINY_RUN,
+        "--runs-dir", str(tmp_path / "runs"),
+    )  # fmt: skip
+    assert result.summary["precision"] == "bf16" and "precision bf16 (" in result.stdout
