@@ -10,10 +10,18 @@ seconds.
     python benchmark.py                                 # 5 scripts x 5 seeds on WindyGrid-v0
     python benchmark.py --scripts reinforce.py a2c.py ppo.py --extra-args "--total-episodes 500"
     python benchmark.py --backend ray --ray-address ray://head:10001
+    python benchmark.py --scripts "td3_bc.py --alpha 0 --exp-name bc" td3_bc.py iql.py \
+        --env-ids Hopper-v5 --datasets hopper-medium.pkl --extra-args "--total-updates 100000"
+
+A `--scripts` entry may carry flags of its own ("td3_bc.py --alpha 0 --exp-name bc": BC under
+its own name). With `--datasets` every run learns from each dataset in turn (`--dataset`),
+and the statistics get each dataset's mean and best episode as reference rows: the offline
+verdict of a dataset is one command.
 """
 
 import ast
 import contextlib
+import csv
 import json
 import logging
 import math
@@ -73,6 +81,8 @@ class Args:
     """the first of those seeds"""
     extra_args: str = ""
     """arguments for every run, e.g. "--total-episodes 500" (not --seed, --env-id, --runs-dir)"""
+    datasets: tuple[str, ...] = ()
+    """datasets of the offline scripts: each run learns from each in turn (--dataset)"""
     runs_dir: str = "runs"
     """the folder that receives the run folders (and this sweep's logs and statistics)"""
     workers: int = os.cpu_count() or 1
@@ -96,10 +106,23 @@ class Job:
     script: str
     seed: int
     command: list[str]  # relative to the repository root, without the Python executable
+    dataset: str | None = None
 
     @property
     def name(self) -> str:
-        return f"{self.env_id}__{Path(self.script).stem}__{self.seed}"
+        data = f"{Path(self.dataset).stem}__" if self.dataset else ""
+        return f"{self.env_id}__{data}{exp_name(self.command)}__{self.seed}"
+
+
+def exp_name(command: list[str]) -> str:
+    """The run's exp_name, as its folder names it: the last --exp-name, else the script's."""
+    name = Path(command[0]).stem
+    for i, token in enumerate(command):
+        if token.startswith("--exp-name="):
+            name = token.split("=", 1)[1]
+        elif token == "--exp-name" and i + 1 < len(command):
+            name = command[i + 1]
+    return name
 
 
 def join_extra_args(argv: list[str]) -> list[str]:
@@ -194,9 +217,38 @@ def unknown_flags(script: str, extra: list[str]) -> list[str]:
     return [flag for flag in dict.fromkeys(typed) if flag.replace("_", "-") not in flags]
 
 
+def split_entry(entry: str) -> list[str]:
+    """A --scripts entry as tokens: the script, then the flags of its own."""
+    try:
+        return shlex.split(entry) or [""]
+    except ValueError as error:
+        return [f"{entry} ({error})"]
+
+
 def check_args(args: Args) -> None:
-    script_problems = {script: script_problem(script) for script in args.scripts}
+    entries = {entry: split_entry(entry) for entry in args.scripts}
+    script_problems = {tokens[0]: script_problem(tokens[0]) for tokens in entries.values()}
     problems = [f"--scripts: {p}" for p in script_problems.values() if p]
+    for entry, (script, *own) in entries.items():
+        owned = {t.split("=", 1)[0].replace("_", "-") for t in own} & set(SWEEP_FLAGS)
+        lacking = [] if script_problems[script] else unknown_flags(script, own)
+        if owned:
+            problems.append(f"--scripts: {entry!r} must not set {', '.join(sorted(owned))}")
+        if lacking:
+            problems.append(f"--scripts: {script} has no {', '.join(lacking)}")
+        if args.datasets and not script_problems[script] and unknown_flags(script, ["--dataset"]):
+            problems.append(f"--datasets: {script} reads no --dataset (an online script)")
+    try:
+        extra_tokens = shlex.split(args.extra_args)
+    except ValueError:
+        extra_tokens = []  # reported below
+    names = [exp_name([*tokens, *extra_tokens]) for tokens in entries.values()]
+    same_name = sorted({name for name in names if names.count(name) > 1})
+    if same_name and len(set(args.scripts)) == len(args.scripts):
+        problems.append(
+            f"--scripts: more than one entry runs as {', '.join(same_name)}: their runs would "
+            "pool in one row; give each its own --exp-name"
+        )
     seeds = args.seeds or ()
     repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})
     twice = {
@@ -224,6 +276,7 @@ def check_args(args: Args) -> None:
             (args.stats_reps < 1, "--stats-reps must be at least 1"),
             (args.ray_address is not None and args.backend != "ray",
              "--ray-address needs --backend ray"),
+            (len(set(args.datasets)) < len(args.datasets), "--datasets: one given twice"),
         ]
         if bad
     ]  # fmt: skip
@@ -233,17 +286,18 @@ def check_args(args: Args) -> None:
         problems.append(f"--extra-args: {error}")
     else:
         # `--seed=5` and `--seed 5` alike; tyro also accepts underscores (`--env_id`).
-        owned = {t.split("=", 1)[0].replace("_", "-") for t in extra} & set(SWEEP_FLAGS)
+        sweep_flags = {*SWEEP_FLAGS, "--dataset"} if args.datasets else set(SWEEP_FLAGS)
+        owned = {t.split("=", 1)[0].replace("_", "-") for t in extra} & sweep_flags
         if owned:
             problems.append(
                 f"--extra-args must not set {', '.join(sorted(owned))}: the sweep sets them for "
-                "every run (use --seeds/--num-seeds, --env-ids, --runs-dir)"
+                "every run (use --seeds/--num-seeds, --env-ids, --runs-dir, --datasets)"
             )
         # Before any run starts: otherwise every run of that script fails, after the others ran.
         lacking = {
             script: unknown_flags(script, extra)
             for script, problem in script_problems.items()
-            if problem is None
+            if problem is None and script
         }
         lacking = [
             f"{script} has no {'flag' if len(flags) == 1 else 'flags'} {', '.join(flags)}"
@@ -274,13 +328,46 @@ def plan(args: Args) -> list[Job]:
     seeds = args.seeds
     if seeds is None:
         seeds = range(args.start_seed, args.start_seed + args.num_seeds)
+    # the runs execute from the repository root: a dataset's path is made absolute
+    datasets = [os.path.abspath(d) if os.path.exists(d) else d for d in args.datasets] or [None]
     return [
-        Job(env_id, script, seed,
-            [script, "--env-id", env_id, "--seed", str(seed), *shlex.split(args.extra_args)])
+        Job(env_id, tokens[0], seed,
+            [*tokens, "--env-id", env_id, "--seed", str(seed),
+             *(["--dataset", dataset] if dataset else []), *shlex.split(args.extra_args)],
+            dataset)
         for env_id in args.env_ids
-        for script in args.scripts
+        for dataset in datasets
+        for tokens in map(split_entry, args.scripts)
         for seed in seeds
     ]  # fmt: skip
+
+
+def dataset_references(jobs: list[Job]) -> list[list]:
+    """Score-table rows of each dataset's mean and best episode return, per env it is swept on,
+    beside which eval_stats ranks the offline runs (none without datasets). Read before any run
+    starts: a dataset that cannot be read is one error line, not a sweep of failed runs."""
+    pairs = sorted({(job.env_id, job.dataset) for job in jobs if job.dataset})
+    if not pairs:
+        return []
+    import envs  # gymnasium and NumPy: only an offline sweep needs them
+
+    rows = []
+    for env_id, dataset in pairs:
+        trajectories = envs.load_dataset(dataset, MODULE_PREFIX.sub("", env_id))
+        returns = envs.dataset_returns(trajectories)
+        for what, value in (("mean", returns.mean()), ("best", returns.max())):
+            rows.append([env_id, f"dataset {what} episode", 0, repr(float(value)), dataset])
+    return rows
+
+
+def write_references(rows: list[list], path: Path) -> Path | None:
+    if not rows:
+        return None
+    with open(path, "w", newline="") as file:
+        table = csv.writer(file)
+        table.writerow(["env_id", "algorithm", "seed", "score", "dataset"])
+        table.writerows(rows)
+    return path
 
 
 class Interrupted(KeyboardInterrupt):
@@ -598,7 +685,10 @@ def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> s
     eval_stats' IQM and mean of the sampled evaluation returns with their intervals."""
 
     def values_of(key, group):
-        rows = summaries.get((group["env_id"], group["algorithm"]), [])
+        names = group["dataset"]["names"] if group.get("dataset") else [None]
+        rows = [
+            r for n in names for r in summaries.get((group["env_id"], group["algorithm"], n), [])
+        ]
         return [float(row[key]) for row in rows if key in row]
 
     def over_seeds(key, group, spread=False):
@@ -617,37 +707,48 @@ def head_to_head(stats: dict, summaries: dict[tuple[str, str], list[dict]]) -> s
             return f"{metric['point']:.2f}"
         return f"{metric['point']:.2f} [{metric['ci_low']:.2f}, {metric['ci_high']:.2f}]"
 
-    lines = [
-        "| env | algorithm | runs | exact expected return, mean [min, max] | IQM [95% CI] "
-        "| mean [95% CI] | success rate | train seconds |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    env_order = list(dict.fromkeys(group["env_id"] for group in stats["groups"]))
-    groups = sorted(stats["groups"], key=lambda g: (env_order.index(g["env_id"]), headline(g)))
+    header = [
+        "env", "algorithm", "runs", "exact expected return, mean [min, max]", "IQM [95% CI]",
+        "mean [95% CI]", "success rate", "train seconds",
+    ]  # fmt: skip
+    rows = []
+    for group in stats["groups"]:  # a task is its env, and its dataset where it has several
+        group.setdefault("task", group["env_id"])
+    task_order = list(dict.fromkeys(group["task"] for group in stats["groups"]))
+    groups = sorted(stats["groups"], key=lambda g: (task_order.index(g["task"]), headline(g)))
     for group in groups:
         iqm, mean = group["metrics"]["iqm"], group["metrics"]["mean"]
-        lines.append(
-            f"| {group['env_id']} | {group['algorithm']} | {group['n_runs']} "
-            f"| {over_seeds('eval_expected_return', group, spread=True)} | {cell(iqm)} "
-            f"| {cell(mean)} | {over_seeds('eval_success_rate', group)} "
-            f"| {over_seeds('train_seconds', group)} |"
-        )
+        rows.append(
+            [group["task"], group["algorithm"], str(group["n_runs"]),
+             over_seeds("eval_expected_return", group, spread=True), cell(iqm), cell(mean),
+             over_seeds("eval_success_rate", group), over_seeds("train_seconds", group)]
+        )  # fmt: skip
+    # a column no run has (the exact return off WindyGrid, a success rate offline) goes
+    shown = [i for i in range(len(header)) if i < 3 or any(row[i] != "-" for row in rows)]
+    lines = ["| " + " | ".join(header[i] for i in shown) + " |", "|---" * len(shown) + "|"]
+    lines += ["| " + " | ".join(row[i] for i in shown) + " |" for row in rows]
     return "\n".join(lines)
 
 
-def summary_key(run_dir: str) -> tuple[str, str]:
-    """(task, algorithm) of a run folder as eval_stats names them: its env id without a module
-    prefix and its exp_name (the script's name unless --extra-args gives an --exp-name)."""
-    env_id, exp_name, _, _ = Path(run_dir).name.rsplit("__", 3)
-    return MODULE_PREFIX.sub("", env_id, count=1), exp_name
+def summary_key(run_dir: str, dataset: str | None) -> tuple[str, str, str | None]:
+    """(env, algorithm, dataset) of a run as eval_stats names them: its folder's env id without
+    a module prefix, its exp_name (the script's name unless its flags give an --exp-name), and
+    the dataset it learnt from, as its --dataset named it."""
+    env_id, name, _, _ = Path(run_dir).name.rsplit("__", 3)
+    return MODULE_PREFIX.sub("", env_id, count=1), name, dataset
 
 
-def statistics(run_dirs: list[str], summaries: dict, sweep_dir: Path, reps: int):
-    """eval_stats over the finished runs, its table printed; (its command, exit status, output)
-    where it failed, else None. In its own process group: after a Ctrl-C the sweep ignores a
-    second one while it prints what finished, and eval_stats must not get it either."""
+def statistics(
+    run_dirs: list[str], summaries: dict, sweep_dir: Path, reps: int, references: Path | None
+):
+    """eval_stats over the finished runs (and the datasets' reference rows), its table printed;
+    (its command, exit status, output) where it failed, else None. In its own process group:
+    after a Ctrl-C the sweep ignores a second one while it prints what finished, and eval_stats
+    must not get it either. An offline sweep prints eval_stats' own report first: its normalised
+    scores and the probabilities of improvement are the verdict."""
     stats_dir, stats_log = sweep_dir / "stats", sweep_dir / "eval_stats.log"
-    command = ["eval_stats.py", *run_dirs, "--out", str(stats_dir), "--reps", str(reps)]
+    inputs = [*run_dirs, *([str(references)] if references else [])]
+    command = ["eval_stats.py", *inputs, "--out", str(stats_dir), "--reps", str(reps)]
     result = subprocess.run(
         [sys.executable, *command],
         cwd=ROOT,
@@ -659,6 +760,8 @@ def statistics(run_dirs: list[str], summaries: dict, sweep_dir: Path, reps: int)
     if result.returncode != 0:
         return command, result.returncode, stats_log, result.stdout + result.stderr
     stats = json.loads((stats_dir / "stats.json").read_text())
+    if references:
+        print("\n" + result.stdout.strip())
     print("\n" + head_to_head(stats, summaries))
     print(f"\nstatistics and plots: {stats_dir}; eval_stats output: {stats_log}")
     return None
@@ -674,9 +777,10 @@ if __name__ == "__main__":
             print(shlex.join(["python", *job.command, "--runs-dir", args.runs_dir]))
         raise SystemExit(0)
     check_runs_dir(args.runs_dir)
+    reference_rows = dataset_references(jobs)
     sys.stdout.reconfigure(line_buffering=True)  # progress as it happens, also through a pipe
     INTERRUPTS.catch()
-    sweep_dir, failures, stopped = None, [], []
+    sweep_dir, failures, stopped, references = None, [], [], None
     run_dirs, summaries, finished = [], {}, 0
     try:
         if args.backend == "ray":
@@ -690,6 +794,7 @@ if __name__ == "__main__":
         logs = sweep_dir / "logs"
         logs.mkdir(parents=True)
         print(f"{len(jobs)} runs, {args.backend} backend; logs in {logs}")
+        references = write_references(reference_rows, sweep_dir / "dataset_references.csv")
 
         started = time.perf_counter()
         # closing: an interrupt between two results still ends the backend's runs
@@ -698,7 +803,8 @@ if __name__ == "__main__":
                 finished += 1
                 if returncode == 0 and run_dir:
                     run_dirs.append(run_dir)
-                    summaries.setdefault(summary_key(run_dir), []).append(parse_summary(output))
+                    key = summary_key(run_dir, job.dataset)
+                    summaries.setdefault(key, []).append(parse_summary(output))
                     status = "ok    "
                 else:
                     failures.append((job, returncode, logs / f"{job.name}.log", output))
@@ -711,7 +817,7 @@ if __name__ == "__main__":
                 )
 
         if run_dirs:
-            failed = statistics(run_dirs, summaries, sweep_dir, args.stats_reps)
+            failed = statistics(run_dirs, summaries, sweep_dir, args.stats_reps, references)
             if failed:
                 command, returncode, stats_log, output = failed
                 failures.append(
@@ -743,7 +849,7 @@ if __name__ == "__main__":
                 file=sys.stderr,
             )
             if run_dirs:
-                statistics(run_dirs, summaries, sweep_dir, args.stats_reps)
+                statistics(run_dirs, summaries, sweep_dir, args.stats_reps, references)
         # 130 after SIGINT and SIGTERM alike, as every script exits: a sweep that stopped
         # where it was asked to, its logs and table written, not a process the signal killed.
         raise SystemExit(130) from None
