@@ -79,8 +79,9 @@ def corl_sample(columns: list, rng: np.random.RandomState) -> list:
 # Ours: the scripts' networks, optimizers and update functions, set up as their main blocks do.
 
 
-def ours(algorithm: str, data: dict, seed: int):
-    """A function running `n` of our updates, with its own networks and sampling stream."""
+def ours(algorithm: str, data: dict, seed: int, precision: str = "fp32"):
+    """A function running `n` of our updates, with its own networks and sampling stream, in
+    the script's training loop's autocast (bf16 or fp32)."""
     module = td3_bc if algorithm == "td3_bc" else iql
     args = module.Args(seed=seed)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
@@ -111,10 +112,12 @@ def ours(algorithm: str, data: dict, seed: int):
         for _ in range(n):
             step += 1
             batch = module.sample(data, rng, args.batch_size)
-            if algorithm == "td3_bc":
-                td3_bc.td3_bc_update(agent, target_agent, optimizers, batch, step, args)
-            else:
-                iql.iql_update(agent, target_agent, optimizers, batch, args)
+            with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16"):
+                if algorithm == "td3_bc":
+                    td3_bc.td3_bc_update(agent, target_agent, optimizers, batch, step, args)
+                else:
+                    iql.iql_update(agent, target_agent, optimizers, batch, args)
+            if algorithm == "iql":
                 schedule.step()
 
     return run
@@ -325,16 +328,17 @@ def iql_flops(batch=BATCH, obs=OBS_DIM, act=ACT_DIM, hidden=HIDDEN):
     return 2 * batch * macs
 
 
-def matmul_gflops(count: int, size: int = 256) -> float:
-    """fp32 torch.mm of (size, size) x (size, size), `count` of them, into one output tensor."""
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    out = torch.empty(size, size)
+def matmul_gflops(count: int, size: int = 256, dtype=torch.float32) -> float:
+    """torch.mm of (size, size) x (size, size) in `dtype`, `count` of them, into one output
+    tensor, per CPU second of this process."""
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+    out = torch.empty(size, size, dtype=dtype)
     for _ in range(5):
         torch.mm(a, b, out=out)
-    started = time.perf_counter()
+    started = time.process_time()
     for _ in range(count):
         torch.mm(a, b, out=out)
-    return 2 * size**3 * count / (time.perf_counter() - started) / 1e9
+    return 2 * size**3 * count / (time.process_time() - started) / 1e9
 
 
 def cpu_name() -> str:
@@ -365,6 +369,9 @@ if __name__ == "__main__":
     parser.add_argument("--corl", metavar="DIR",
                         help="also time CORL's trainers: DIR/td3_bc.py, DIR/iql.py")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"],
+                        help="ours in each (default: fp32, and bf16 where this CPU has it "
+                        "natively, as the scripts' --precision auto)")  # fmt: skip
     options = parser.parse_args()
     if options.rounds < 1 or options.updates < 1 or options.warmup_updates < 0:
         parser.error("--rounds and --updates must be at least 1, --warmup-updates at least 0")
@@ -378,58 +385,71 @@ if __name__ == "__main__":
           f"({torch.backends.cpu.get_cpu_capability()}), torch {torch.__version__}, "
           f"{options.threads} thread(s), load {load_start}", flush=True)  # fmt: skip
 
+    cpu = torch.device("cpu")
+    precisions = options.precision or sorted({"fp32", td3_bc.resolve_precision("auto", cpu)[0]})
+    print(f"ours in {' and '.join(precisions)}: {td3_bc.resolve_precision('auto', cpu)[1]}")
     data = make_data(options.seed)
     columns = corl_columns(data)
     runners = {}  # (algorithm, implementation) -> run(n)
     for algorithm in options.algorithms:
         name = NAMES[algorithm]
         baseline = baseline_td3_bc if algorithm == "td3_bc" else baseline_iql
-        runners[name, "ours"] = ours(algorithm, data, options.seed)
+        for precision in precisions:
+            runners[name, f"ours {precision}"] = ours(algorithm, data, options.seed, precision)
         runners[name, "baseline (CORL's way)"] = baseline(columns, options.seed)
         if options.corl:
             runners[name, "CORL"] = corl(algorithm, options.corl, columns, options.seed)
     for run in runners.values():  # one-off allocations, the optimizers' state: untimed
         run(options.warmup_updates)
 
+    # CPU seconds of this process (one thread): what other jobs on the machine take is not
+    # counted, so a loaded machine slows every implementation alike and the ratios hold
     speeds = {key: [] for key in runners}
-    gflops = []
+    gflops = {precision: [] for precision in precisions}
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     for round_ in range(options.rounds):
         order = list(runners) if round_ % 2 == 0 else list(reversed(runners))
         for key in order:
-            started = time.perf_counter()
+            started = time.process_time()
             runners[key](options.updates)
-            speeds[key].append(options.updates / (time.perf_counter() - started))
-        gflops.append(matmul_gflops(options.updates))
+            speeds[key].append(options.updates / (time.process_time() - started))
+        for precision in precisions:
+            gflops[precision].append(matmul_gflops(options.updates, dtype=dtypes[precision]))
         print(f"round {round_ + 1}: " + ", ".join(
-            f"{a} {i} {v[-1]:.0f}" for (a, i), v in speeds.items()) + "; "
-            f"matmul {gflops[-1]:.1f} GFLOPS", flush=True)  # fmt: skip
+            f"{a} {i} {v[-1]:.0f}" for (a, i), v in speeds.items()) + "; matmul " + ", ".join(
+            f"{p} {g[-1]:.1f} GFLOPS" for p, g in gflops.items()), flush=True)  # fmt: skip
 
     print(f"\n{options.rounds} rounds of {options.updates} updates (after {options.warmup_updates}"
           f" untimed), batch {BATCH}, {TRANSITIONS:,} random Hopper-shaped transitions; "
-          f"updates/s")  # fmt: skip
+          f"updates per CPU second")  # fmt: skip
     head = " | ".join(f"round {r + 1}" for r in range(options.rounds))
-    print(f"| algorithm | implementation | {head} | median | ours / this: median [range] |")
-    print("|---|---|" + "---|" * options.rounds + "---|---|")
+    ratio_heads = " | ".join(f"ours {p} / this: median [range]" for p in precisions)
+    print(f"| algorithm | implementation | {head} | median | {ratio_heads} |")
+    print("|---|---|" + "---|" * (options.rounds + 1 + len(precisions)))
     for (algorithm, implementation), values in speeds.items():
-        mine = speeds[algorithm, "ours"]
-        ratios = [a / b for a, b in zip(mine, values, strict=True)]
-        ratio = (
-            "" if implementation == "ours"
-            else f"x{statistics.median(ratios):.2f} [{min(ratios):.2f}, {max(ratios):.2f}]"
-        )  # fmt: skip
+        ratio_cells = []
+        for precision in precisions:
+            ratios = [a / b for a, b in zip(speeds[algorithm, f"ours {precision}"], values,
+                                            strict=True)]  # fmt: skip
+            ratio_cells.append(
+                "" if implementation == f"ours {precision}"
+                else f"x{statistics.median(ratios):.2f} [{min(ratios):.2f}, {max(ratios):.2f}]"
+            )  # fmt: skip
         cells = " | ".join(f"{v:.0f}" for v in values)
         print(f"| {algorithm} | {implementation} | {cells} | {statistics.median(values):.0f} "
-              f"| {ratio} |")  # fmt: skip
+              f"| {' | '.join(ratio_cells)} |")  # fmt: skip
 
-    rate = statistics.median(gflops)
-    print(f"\nmatmul rate: {rate:.1f} GFLOPS fp32, (256, 256) x (256, 256) torch.mm, "
-          f"{options.threads} thread(s), median of the rounds [{min(gflops):.1f}, "
-          f"{max(gflops):.1f}]")  # fmt: skip
-    for algorithm in options.algorithms:
-        name = NAMES[algorithm]
-        flops = td3_bc_flops() if algorithm == "td3_bc" else iql_flops()
-        floor = rate * 1e9 / flops
-        mine = statistics.median(speeds[name, "ours"])
-        print(f"{name}: {flops / 1e6:.1f} MFLOP of matmuls per update of ours; matmul floor "
-              f"{floor:.0f} updates/s; ours {mine:.0f}, {mine / floor:.0%} of it")  # fmt: skip
+    for precision, rates in gflops.items():
+        rate = statistics.median(rates)
+        print(f"\nmatmul rate: {rate:.1f} GFLOPS {precision}, (256, 256) x (256, 256) torch.mm, "
+              f"{options.threads} thread(s), median of the rounds [{min(rates):.1f}, "
+              f"{max(rates):.1f}]")  # fmt: skip
+        for algorithm in options.algorithms:
+            name = NAMES[algorithm]
+            flops = td3_bc_flops() if algorithm == "td3_bc" else iql_flops()
+            floor = rate * 1e9 / flops
+            mine = statistics.median(speeds[name, f"ours {precision}"])
+            print(f"{name}: {flops / 1e6:.1f} MFLOP of matmuls per update of ours; {precision} "
+                  f"matmul floor {floor:.0f} updates/s; ours {precision} {mine:.0f}, "
+                  f"{mine / floor:.0%} of it")  # fmt: skip
     print(f"load average at start {load_start}, at end {load()}")

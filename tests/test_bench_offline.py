@@ -19,7 +19,12 @@ def test_tiny_run_prints_the_table():
     result = run_in_process(SCRIPT, "--rounds", "2", "--updates", "4", "--warmup-updates", "2",
                             check=False)  # fmt: skip
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
-    for row in ("| TD3+BC | ours |", "| TD3+BC | baseline", "| IQL | ours |", "| IQL | baseline"):
+    for row in (
+        "| TD3+BC | ours fp32 |",
+        "| TD3+BC | baseline",
+        "| IQL | ours fp32 |",
+        "| IQL | baseline",
+    ):
         assert row in result.stdout
     assert "matmul floor" in result.stdout and "load average at start" in result.stdout
 
