@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import tyro
-from scripttools import ROOT, assert_user_error, read_scalars, run_script
+from scripttools import ROOT, assert_user_error, parse_summary, read_scalars, run_script
 
 import benchmark
 
@@ -104,7 +104,9 @@ def test_good_seeds_and_flags_pass():
         ["--start-seed", str(2**32 - 3), "--num-seeds", "3"],
         # the real flags of both scripts, as tyro takes them: `_` for `-`, `=value`, --no-*
         ["--scripts", "qlearning_tabular.py", "reinforce.py",
-         "--extra-args=--total_episodes=30 --no-track --capture-video --exp-name x --help"],
+         "--extra-args=--total_episodes=30 --no-track --capture-video --help"],
+        # an --exp-name for every run names one script's runs (two would pool in one row)
+        ["--scripts", "reinforce.py", "--extra-args=--exp-name x"],
     ]:  # fmt: skip
         benchmark.check_args(tyro.cli(benchmark.Args, args=argv))
 
@@ -236,12 +238,12 @@ def test_head_to_head_leads_with_the_exact_expected_return():
         ]
     }  # fmt: skip
     summaries = {
-        ("WindyGrid-v0", "a2c"): [
+        ("WindyGrid-v0", "a2c", None): [
             {"eval_expected_return": "79.0", "eval_success_rate": "1.0", "train_seconds": "2.0"},
             {"eval_expected_return": "81.0", "eval_success_rate": "0.5", "train_seconds": "4.0"},
             {"eval_expected_return": "80.5", "eval_success_rate": "0.0", "train_seconds": "3.0"},
         ],
-        ("CartPole-v1", "a2c"): [{"train_seconds": "10.0"}],
+        ("CartPole-v1", "a2c", None): [{"train_seconds": "10.0"}],
     }
     header, rule, windy, cartpole = benchmark.head_to_head(stats, summaries).splitlines()
     columns = [c.strip() for c in header.strip("|").split("|")]
@@ -270,8 +272,8 @@ def test_head_to_head_ranks_by_the_exact_expected_return_within_each_env():
               ("CartPole-v1", "b", 500.0), ("CartPole-v1", "a", 400.0)]  # fmt: skip
     stats = {"groups": [group(*g) for g in groups]}
     summaries = {
-        ("WindyGrid-v0", "noisy"): [{"eval_expected_return": "79.5"}],
-        ("WindyGrid-v0", "exact"): [{"eval_expected_return": "79.9"}],
+        ("WindyGrid-v0", "noisy", None): [{"eval_expected_return": "79.5"}],
+        ("WindyGrid-v0", "exact", None): [{"eval_expected_return": "79.9"}],
     }
     rows = benchmark.head_to_head(stats, summaries).splitlines()[2:]
     assert [row.split("|")[2].strip() for row in rows] == ["exact", "noisy", "b", "a"]
@@ -279,9 +281,11 @@ def test_head_to_head_ranks_by_the_exact_expected_return_within_each_env():
 
 def test_summaries_are_keyed_as_eval_stats_names_the_runs():
     # --extra-args "--exp-name x" names the runs' algorithm x; a module prefix names no task
-    assert benchmark.summary_key("/r/envs:WindyGrid-v0__x__3__1700000000") == ("WindyGrid-v0", "x")
-    assert benchmark.summary_key("r/Hopper-v5__td3_continuous_action__0__1") == (
-        "Hopper-v5", "td3_continuous_action"
+    assert benchmark.summary_key("/r/envs:WindyGrid-v0__x__3__1700000000", None) == (
+        "WindyGrid-v0", "x", None
+    )  # fmt: skip
+    assert benchmark.summary_key("r/Hopper-v5__td3_continuous_action__0__1", "/d.pkl") == (
+        "Hopper-v5", "td3_continuous_action", "/d.pkl"
     )  # fmt: skip
 
 
@@ -325,6 +329,13 @@ def test_small_local_sweep(local_sweep):
     }
     (sweep,) = runs.glob("_benchmark__*")
     assert len(list((sweep / "logs").glob("*.log"))) == 4
+    for row in table:  # the headline column: the two runs' own exact returns, from their logs
+        _, script, n_runs, exact = [cell.strip() for cell in row.strip("|").split("|")][:4]
+        logs = sorted((sweep / "logs").glob(f"WindyGrid-v0__{script}__*.log"))
+        values = [parse_summary(log.read_text())["eval_expected_return"] for log in logs]
+        mean, low, high = map(float, re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", exact).groups())
+        assert n_runs == "2" and len(values) == 2
+        assert (mean, low, high) == pytest.approx((sum(values) / 2, *sorted(values)), abs=5e-4)
     assert (sweep / "stats" / "stats.json").is_file() and (sweep / "stats" / "scores.csv").is_file()
     assert "4 of 4 runs finished" in result.stdout
 
@@ -483,6 +494,44 @@ def ray_can_start() -> str | None:
     return None
 
 
+# What Ray 2.60 says where a local node cannot start on the machine, after benchmark.py's
+# "error: could not start Ray: TYPE: ": its GCS server could not start (as where its port is
+# taken: RAY_GCS_SERVER_PORT set to a port in use), its raylet or object store never came up,
+# no space left where it writes its session.
+RAY_START_FAILURES = (
+    "Failed to start GCS",
+    "timed out during startup",
+    "while waiting for node to startup",
+    "may not have started successfully",
+    "[Errno 28] No space left on device",
+)
+
+
+def ray_start_failure(result: subprocess.CompletedProcess) -> str | None:
+    """The error line of a sweep that stopped at a known Ray start-up failure, before it began,
+    or None: any other failure under Ray, a traceback through the project's Ray path or a
+    runtime_env Ray refused included, is the project's own."""
+    lines = result.stderr.strip().splitlines()
+    line = lines[-1] if lines else ""
+    known = line.startswith("error: could not start Ray: ") and any(
+        failure in line for failure in RAY_START_FAILURES
+    )
+    return line if known and result.returncode == 1 and not result.stdout.strip() else None
+
+
+def test_only_a_known_ray_start_up_failure_skips_the_ray_test():
+    def skipped(stderr, stdout="", returncode=1):
+        return ray_start_failure(subprocess.CompletedProcess([], returncode, stdout, stderr))
+
+    gcs = "error: could not start Ray: RuntimeError: Failed to start GCS.  Last 1 lines of error"
+    assert skipped(f"WARNING gcs_client.cc:210: Failed to get cluster ID\n{gcs}\n") == gcs
+    # a bug in the project's Ray path, once the sweep began; a working_dir Ray would not take
+    bug = 'File "benchmark.py", in ray_backend\n    ray.remote(num_cpus=0)(StopFlag)\nTypeError: x'
+    assert skipped(bug, stdout="4 runs, ray backend; logs in runs/_benchmark__1/logs\n") is None
+    assert skipped("error: could not start Ray: ValueError: Package size (600MiB) exceeds") is None
+    assert skipped(gcs, returncode=0) is None
+
+
 @pytest.mark.skipif(ray_can_start() is not None, reason=str(ray_can_start()))
 def test_ray_backend_gives_the_same_runs_as_local(local_sweep, tmp_path):
     local_runs, _ = local_sweep
@@ -491,8 +540,8 @@ def test_ray_backend_gives_the_same_runs_as_local(local_sweep, tmp_path):
         "--num-seeds", "2", f"--extra-args={TINY}", "--runs-dir", str(tmp_path),
         "--stats-reps", "200", check=False,
     )  # fmt: skip
-    if result.returncode != 0 and "ray" in result.stderr.lower() and "[1/4]" not in result.stdout:
-        pytest.skip(f"Ray could not start here: {result.stderr.strip().splitlines()[-1]}")
+    if line := ray_start_failure(result):
+        pytest.skip(f"Ray cannot start on this machine: {line}")
     assert result.returncode == 0, result.stdout + result.stderr
     ray_runs, local = completed_runs(tmp_path), completed_runs(local_runs)
     assert set(ray_runs) == set(local)

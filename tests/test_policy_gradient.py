@@ -281,7 +281,7 @@ def test_collect_on_builtin_vector_envs(env_id):
 def small_runs(request, tmp_path_factory):
     name = request.param
     runs = str(tmp_path_factory.mktemp(name))
-    args = ["--total-episodes", "60", "--eval-episodes", "10", "--seed", "2", "--runs-dir", runs]
+    args = ["--total-episodes", "300", "--eval-episodes", "10", "--seed", "2", "--runs-dir", runs]
     first = run_in_process(f"{name}.py", *args, "--save-model")
     second = run_in_process(f"{name}.py", *args)
     return name, first, second
@@ -296,12 +296,12 @@ def test_script_end_to_end(small_runs):
     run_dir = summary["run_dir"]
     assert os.path.basename(run_dir).startswith(f"WindyGrid-v0__{name}__2__")
     scalars = read_scalars(run_dir)
-    assert len(scalars["charts/episodic_return"]) == 60
+    assert len(scalars["charts/episodic_return"]) == 300
     assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
     episode_steps = [step for step, _ in scalars["charts/episodic_return"]]
     assert episode_steps == sorted(episode_steps) and episode_steps[-1] == summary["env_steps"]
-    assert len(set(episode_steps)) > 40  # each episode where it ended, not 6 combs of 10
-    assert len(scalars["losses/policy_loss"]) == len(scalars["losses/entropy"]) == 6
+    assert len(set(episode_steps)) > 200  # each episode where it ended, not 30 combs of 10
+    assert len(scalars["losses/policy_loss"]) == len(scalars["losses/entropy"]) == 30
     assert scalars["charts/SPS"] and "charts/greedy_return" not in scalars
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 10 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
@@ -309,11 +309,11 @@ def test_script_end_to_end(small_runs):
     # the raw return's spread (tens of reward units here), not the normalised one's 1.0
     assert all(v > 2 for _, v in scalars["charts/return_to_go_std"])
     if name == "a2c":
-        assert len(scalars["losses/value_loss"]) == 6
+        assert len(scalars["losses/value_loss"]) == 30
         ratios = [v for _, v in scalars["charts/advantage_std_ratio"]]
-        assert len(ratios) == 6 and all(0 < v < 2 for v in ratios)
-        line = f"std(G - V(s)) / std(G): {np.mean(ratios):.3f} over the first 6 updates, "
-        assert line + f"{np.mean(ratios):.3f} over the last 6\n" in result.stdout
+        assert len(ratios) == 30 and all(0 < v < 2 for v in ratios)
+        line = f"std(G - V(s)) / std(G): {np.mean(ratios):.3f} over the first 30 updates, "
+        assert line + f"{np.mean(ratios):.3f} over the last 30\n" in result.stdout
     else:
         assert "losses/value_loss" not in scalars
 
@@ -375,13 +375,21 @@ def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small
     assert exact == pytest.approx(independent, abs=1e-4)  # printed with 4 decimals
     scalars = read_scalars(run_dir)
     assert scalars["eval/expected_return"][0][1] == pytest.approx(exact, abs=1e-4)
-    assert scalars["eval/expected_return_stochastic"][0][1] == pytest.approx(
-        independent_expected_return(probs), abs=1e-3
-    )
+    sampling = independent_expected_return(probs)
+    assert scalars["eval/expected_return_stochastic"][0][1] == pytest.approx(sampling, abs=1e-3)
+    # Learnt, though 300 episodes leave the greedy policy short of the goal: the sampling policy
+    # gains 10 on the uniform one (-94.58) and on this seed's untrained network. Seeds 0-29:
+    # -76 to -24, 15 to 71 above their untrained networks.
+    torch.manual_seed(2)  # the script's first draws are its network's initial weights
+    with torch.no_grad():
+        untrained = module.Agent(gym.spaces.Discrete(100), 4, 128).action_probs(torch.arange(100))
+    start = ruler.expected_return(untrained.double().numpy())
+    uniform = ruler.expected_return(np.full((100, 4), 0.25))
+    assert sampling >= max(uniform, start) + 10, (sampling, uniform, start)
     assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
-    # the noise-free learning curve: one point at each of the 6 progress reports
+    # the noise-free learning curve: one point at each of the 10 progress reports
     curve = scalars["charts/expected_return"]
-    assert len(curve) == 6 and curve[-1] == (first.summary["env_steps"], pytest.approx(exact))
+    assert len(curve) == 10 and curve[-1] == (first.summary["env_steps"], pytest.approx(exact))
     # cumulative regret, one point per training episode, at the episode's end step
     regret, returns = scalars["charts/regret"], scalars["charts/episodic_return"]
     assert [step for step, _ in regret] == [step for step, _ in returns]
@@ -389,23 +397,42 @@ def test_exact_ruler_matches_an_independent_evaluation_of_the_saved_policy(small
     np.testing.assert_allclose([value for _, value in regret], shortfall, rtol=1e-4)
 
 
+def cartpole_baselines(module, seed: int, num_envs: int, episodes: int) -> tuple[float, float]:
+    """The mean returns of the uniform random policy and of the untrained network of `seed` on
+    the evaluation episodes that end a run of that seed (its env reset with seed + 10,000)."""
+    eval_env = module.make_envs("CartPole-v1", num_envs)
+    eval_env.reset(seed=seed + 10_000)  # CartPole draws only its start states: the same ones
+    uniform = module.collect_episodes(
+        eval_env, FixedPolicy([0.5, 0.5]), CPU, episodes, np.random.default_rng(0)
+    )["episode_returns"].mean()
+    torch.manual_seed(seed)  # the script's first draws are its network's initial weights
+    untrained = module.Agent(eval_env.single_observation_space, 2, 128)
+    greedy = module.evaluate(eval_env, untrained, CPU, episodes, seed + 10_000)
+    return uniform, greedy["mean_return"]
+
+
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
-def test_runs_on_a_box_observation_env(name, tmp_path):
+def test_learns_on_a_box_observation_env(name, tmp_path):
     result = run_in_process(
-        f"{name}.py", "--env-id", "CartPole-v1", "--total-episodes", "20", "--num-envs", "4",
-        "--episodes-per-batch", "4", "--eval-episodes", "4", "--eval-interval", "150",
-        "--runs-dir", str(tmp_path),
+        f"{name}.py", "--env-id", "CartPole-v1", "--total-episodes", "200", "--num-envs", "4",
+        "--episodes-per-batch", "4", "--eval-episodes", "10", "--eval-interval", "1500",
+        "--interval-eval-episodes", "2", "--runs-dir", str(tmp_path),
     )  # fmt: skip
     assert "eval_success_rate" not in result.summary
     scalars = read_scalars(result.summary["run_dir"])
     update_ends = [step for step, _ in scalars["losses/policy_loss"]]
-    assert len(update_ends) == 5
+    assert len(update_ends) == 50
     # --eval-interval counts environment steps: at the first update at or past each multiple
-    multiples = range(150, update_ends[-1] + 1, 150)
+    multiples = range(1500, update_ends[-1] + 1, 1500)
     expected = sorted({min(end for end in update_ends if end >= m) for m in multiples})
     assert [step for step, _ in scalars["charts/greedy_return"]] == expected and expected
     assert [step for step, _ in scalars["charts/train_seconds"]] == expected
-    assert 8 <= result.summary["eval_mean_return"] <= 500
+    # Learnt: twice the random policy's return on the same 10 episodes (about 22), and 20 above
+    # the untrained network's. Seeds 0-29 of this run: 81-424 (REINFORCE), 56-336 (A2C); random
+    # 15-30, untrained 9-112, 39 or more below each seed's trained return.
+    uniform, untrained = cartpole_baselines(importlib.import_module(name), 1, 4, 10)
+    assert result.summary["eval_mean_return"] >= 2 * uniform, (result.summary, uniform)
+    assert result.summary["eval_mean_return"] >= untrained + 20, (result.summary, untrained)
 
 
 def bad_files(folder):
@@ -479,9 +506,31 @@ def test_bad_input_is_one_clear_line(name, tmp_path):
     assert not runs.exists()  # a rejected run writes nothing
 
 
+class DeviceChosen(Exception):
+    """Raised where a script moves its network to a device: the run stops there."""
+
+
 @pytest.mark.parametrize("name", ["reinforce", "a2c"])
-def test_cuda_is_on_by_default_and_used_only_when_present(name):
+def test_cuda_is_on_by_default_and_used_only_when_present(name, tmp_path, monkeypatch):
     assert importlib.import_module(name).Args().cuda is True
+
+    def moved(module, *args, **kwargs):
+        device = next((a for a in args if isinstance(a, torch.device | str)), kwargs.get("device"))
+        raise DeviceChosen(torch.device(device).type)
+
+    monkeypatch.setattr(torch.nn.Module, "to", moved)
+
+    def device_chosen(gpu_present: bool, *flags: str) -> str:
+        # no GPU is needed to see a present one chosen: the run stops at the network's move
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: gpu_present)
+        with pytest.raises(DeviceChosen) as chosen:
+            run_in_process(f"{name}.py", *flags, "--runs-dir", str(tmp_path))
+        return str(chosen.value)
+
+    assert device_chosen(True) == "cuda"  # --cuda is the default
+    assert device_chosen(True, "--no-cuda") == "cpu"
+    assert device_chosen(False) == "cpu"
+    assert device_chosen(False, "--cuda") == "cpu"
 
 
 def test_a2c_on_frozenlake_warns_of_nothing(tmp_path):

@@ -231,27 +231,46 @@ def test_saved_model_evaluates_again_without_training(small_runs, tmp_path):
     assert again.summary["run_dir"].endswith("-eval")
 
 
-def test_runs_on_a_box_observation_env_with_a_step_budget(tmp_path):
+def cartpole_baselines(seed: int, num_envs: int, episodes: int) -> tuple[float, float]:
+    """The mean returns of the uniform random policy and of the untrained network of `seed` on
+    the evaluation episodes that end a run of that seed (its env reset with seed + 10,000)."""
+    eval_env = ppo.make_envs("CartPole-v1", num_envs)
+    eval_env.reset(seed=seed + 10_000)  # CartPole draws only its start states: the same ones
+    uniform = ppo.collect_episodes(
+        eval_env, FixedPolicy([0.5, 0.5]), CPU, episodes, np.random.default_rng(0)
+    )["episode_returns"].mean()
+    torch.manual_seed(seed)  # the script's first draws are its network's initial weights
+    untrained = ppo.Agent(eval_env.single_observation_space, 2, 128)
+    greedy = ppo.evaluate(eval_env, untrained, CPU, episodes, seed + 10_000)
+    return uniform, greedy["mean_return"]
+
+
+def test_learns_on_a_box_observation_env_with_a_step_budget(tmp_path):
     result = run_in_process(
         "ppo.py", "--env-id", "CartPole-v1", "--num-envs", "4", "--episodes-per-batch", "4",
-        "--total-timesteps", "600", "--total-episodes", "None", "--eval-episodes", "4",
-        "--eval-interval", "100", "--target-kl", "0.001", "--clip-vloss", "--runs-dir",
-        str(tmp_path),
+        "--total-timesteps", "5000", "--total-episodes", "None", "--eval-episodes", "10",
+        "--eval-interval", "1000", "--interval-eval-episodes", "2", "--target-kl", "0.001",
+        "--clip-vloss", "--runs-dir", str(tmp_path),
     )  # fmt: skip
     assert "eval_success_rate" not in result.summary
-    assert 600 <= result.summary["env_steps"] < 600 + 4 * 500
+    assert 5000 <= result.summary["env_steps"] < 5000 + 4 * 500
     scalars = read_scalars(result.summary["run_dir"])
     update_ends = [step for step, _ in scalars["losses/policy_loss"]]
     assert len(update_ends) >= 2
     # --eval-interval counts environment steps: at the first update at or past each multiple
-    multiples = range(100, update_ends[-1] + 1, 100)
+    multiples = range(1000, update_ends[-1] + 1, 1000)
     expected = sorted({min(end for end in update_ends if end >= m) for m in multiples})
-    assert [step for step, _ in scalars["charts/greedy_return"]] == expected
+    assert [step for step, _ in scalars["charts/greedy_return"]] == expected and expected
     # annealed by the step budget, the one that ends this run
     logged = scalars["charts/learning_rate"]
     for (_, lr), (steps_before, _) in zip(logged[1:], logged, strict=False):
-        assert lr == pytest.approx(3e-3 * (1 - steps_before / 600), rel=1e-5)
-    assert 8 <= result.summary["eval_mean_return"] <= 500
+        assert lr == pytest.approx(3e-3 * (1 - steps_before / 5000), rel=1e-5)
+    # Learnt: twice the random policy's return on the same 10 episodes (about 22), and 20 above
+    # the untrained network's. Seeds 0-19 of this run: 73-500; random 15-30, untrained 9-112,
+    # 60 or more below each seed's trained return.
+    uniform, untrained = cartpole_baselines(1, 4, 10)
+    assert result.summary["eval_mean_return"] >= 2 * uniform, (result.summary, uniform)
+    assert result.summary["eval_mean_return"] >= untrained + 20, (result.summary, untrained)
 
 
 @pytest.mark.parametrize("num_envs", [1, 2])

@@ -89,14 +89,18 @@ def small_run(tmp_path_factory):
     flags = ["--env-id", "InvertedPendulum-v5", "--total-timesteps", "3000", "--num-steps",
              "500", *SMALL, "--eval-episodes", "3", "--seed", "2", "--runs-dir",
              str(runs)]  # fmt: skip
-    trained = run_in_process("ppo_continuous_action.py", *flags, "--save-model")
+    episodes = runs / "episodes.pkl"  # every training episode, to check the logs against
+    trained = run_in_process(
+        "ppo_continuous_action.py", *flags, "--save-model", "--save-dataset", str(episodes)
+    )
     model = os.path.join(trained.summary["run_dir"], "agent.pt")
     reloaded = run_in_process("ppo_continuous_action.py", *flags, "--load-model", model)
-    return trained, reloaded
+    with open(episodes, "rb") as file:
+        return trained, reloaded, pickle.load(file)
 
 
 def test_script_end_to_end(small_run):
-    trained, _ = small_run
+    trained, _, episodes = small_run
     summary = trained.summary
     assert list(summary) == ["eval_mean_return", "train_seconds", "env_steps", "run_dir"]
     assert 3000 <= summary["env_steps"] < 3000 + 1000
@@ -105,13 +109,61 @@ def test_script_end_to_end(small_run):
     losses = ["policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"]
     for tag in [*(f"losses/{name}" for name in losses), "charts/learning_rate"]:
         assert scalars[tag], tag
+    # the raw returns, episode by episode as the data holds them, not the scaled rewards':
+    # InvertedPendulum pays 1 for each step that ends with the pole up
+    returns = [value for _, value in scalars["charts/episodic_return"]]
+    upright = [len(t["rewards"]) - t["terminals"][-1] for t in episodes]
+    assert returns == [t["rewards"].sum() for t in episodes] == upright
+    # annealed linearly from 3e-4 by the steps already spent
+    logged = scalars["charts/learning_rate"]
+    assert logged[0][1] == pytest.approx(3e-4)
+    for (_, lr), (steps_before, _) in zip(logged[1:], logged, strict=False):
+        assert lr == pytest.approx(3e-4 * (1 - steps_before / 3000), rel=1e-5)
+    # the Gaussian's entropy is its log std's alone: the last minibatch's is the saved model's,
+    # one Adam step (lr 5e-5) before it; an update earlier it was 4e-4 higher
+    state = torch.load(os.path.join(summary["run_dir"], "agent.pt"), weights_only=True)
+    entropy = pca.gaussian_entropy(state["actor_logstd"]).item()
+    assert scalars["losses/entropy"][-1][1] == pytest.approx(entropy, abs=1e-4)
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 3  # and their mean is the summary's, which prints 4 decimals
     assert np.mean(evals) == pytest.approx(summary["eval_mean_return"], abs=1e-4)
 
 
+def test_the_normalisers_hold_the_statistics_of_every_training_step(small_run):
+    trained, _, episodes = small_run
+    state = torch.load(os.path.join(trained.summary["run_dir"], "agent.pt"), weights_only=True)
+    steps = trained.summary["env_steps"]
+    # the observations: every one the agent acted on, each once (not the resets' extra ones)
+    obs = np.concatenate([t["observations"] for t in episodes]).astype(np.float64)
+    assert len(obs) == steps and state["obs_rms.count"].item() == pytest.approx(steps + 1e-4)
+    mean, var = with_the_prior(obs)
+    np.testing.assert_allclose(state["obs_rms.mean"].numpy(), mean, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(state["obs_rms.var"].numpy(), var, rtol=1e-6)
+    # the rewards' scale: the spread of the discounted return so far, restarted each episode
+    so_far = np.concatenate([discounted_so_far(t["rewards"], 0.99) for t in episodes])
+    assert state["return_rms.count"].item() == pytest.approx(steps + 1e-4)
+    assert state["return_rms.var"].item() == pytest.approx(with_the_prior(so_far)[1], rel=1e-6)
+
+
+def with_the_prior(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and variance of `values` merged with RunningMeanStd's prior (count 1e-4, mean
+    0, variance 1), which adds 1e-4 / len(values) to the variance."""
+    n, prior = len(values), 1e-4
+    mean, var, total = values.mean(0), values.var(0), n + prior
+    return n * mean / total, (prior + n * var + mean**2 * prior * n / total) / total
+
+
+def discounted_so_far(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = r_t + gamma G_(t-1) from the episode's first step, in a plain loop."""
+    returns, total = [], 0.0
+    for reward in rewards.astype(np.float64):
+        total = reward + gamma * total
+        returns.append(total)
+    return np.array(returns)
+
+
 def test_the_saved_model_holds_the_normalisation_and_evaluates_to_the_same_return(small_run):
-    trained, reloaded = small_run
+    trained, reloaded, _ = small_run
     state = torch.load(os.path.join(trained.summary["run_dir"], "agent.pt"), weights_only=True)
     assert state["obs_rms.count"].item() > 1000  # the statistics the agent was trained with
     assert reloaded.summary["env_steps"] == 0 and reloaded.summary["run_dir"].endswith("-eval")

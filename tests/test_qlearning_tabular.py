@@ -93,15 +93,18 @@ def test_script_writes_logs_summary_heatmap_and_model(small_run):
     steps = [step for step, _ in returns]
     assert steps == sorted(steps) and steps[-1] == summary["env_steps"]
     assert sum(v for _, v in scalars["charts/episodic_length"]) == summary["env_steps"]
+    # each episode's epsilon, from the fraction of the 400 done before it: 1 decaying to 0.05
     epsilons = [v for _, v in scalars["charts/epsilon"]]
-    assert epsilons[0] == 1.0 and all(a > b for a, b in zip(epsilons, epsilons[1:], strict=False))
+    np.testing.assert_allclose(epsilons, 0.05 + 0.95 * np.exp(-3.0 * np.arange(400) / 400), 1e-6)
     assert len(scalars["losses/td_error"]) == 400 and scalars["charts/SPS"]
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 20 and np.mean(evals) == pytest.approx(summary["eval_mean_return"], 1e-4)
     assert scalars["eval/success_rate"][0][1] == pytest.approx(summary["eval_success_rate"])
     assert scalars["eval/expected_return"][0][1] == pytest.approx(summary["eval_expected_return"])
     assert scalars["eval/optimal_return"][0][1] == pytest.approx(80.2079, abs=1e-3)
-    assert summary["eval_expected_return"] <= 80.2079 + 1e-6
+    # Learnt: 400 episodes take the greedy policy most of the way from the uniform random
+    # policy's -94.58 to the optimum, 80.21 (seeds 0-159: 67.5-80.0, 5 of them below 77)
+    assert 60 <= summary["eval_expected_return"] <= 80.2079 + 1e-6
     assert "mean |TD error|: first 2000 updates" in result.stdout
     # the noise-free learning curve at each of the 10 progress reports
     curve = scalars["charts/expected_return"]
@@ -152,7 +155,9 @@ def test_runs_on_a_toy_text_env(tmp_path):
     )  # fmt: skip
     summary = result.summary
     assert "eval_success_rate" not in summary  # CliffWalking reports no success
-    assert summary["eval_expected_return"] <= -13  # nothing beats the optimum
+    # the optimum, -13, along the cliff's edge (not a safer path further from it, -15 or -17,
+    # as SARSA's epsilon-greedy learns): seeds 0-19, 100-119 and 200-279 all reach it
+    assert summary["eval_expected_return"] == pytest.approx(-13.0, abs=1e-4)
     assert "optimum -13.000" in result.stdout
     assert "greedy policy (?" not in result.stdout  # the arrow grid is WindyGrid's alone
 
