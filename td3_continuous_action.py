@@ -576,9 +576,12 @@ if __name__ == "__main__":
                         scalars.append(("charts/q_estimate", greedy["q_estimate"], global_step))
                         scalars.append(("charts/q_true", greedy["q_true"], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
-                if report or time.perf_counter() - last_print >= 30.0:
+                if report or evaluate_now or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
                     mean_return = np.mean(recent_returns) if recent_returns else math.nan
+                    greedy_text = (
+                        f" greedy_return={greedy['mean_return']:.2f}" if evaluate_now else ""
+                    )
                     loss = (
                         f"qf_loss={losses['losses/qf_loss'].item():.3f}"
                         if losses
@@ -586,8 +589,8 @@ if __name__ == "__main__":
                     )
                     print(
                         f"[{100 * min(progress, 1):3.0f}%] episode={episode} "
-                        f"global_step={global_step} mean_return={mean_return:.2f} {loss} "
-                        f"SPS={sps}"
+                        f"global_step={global_step} mean_return={mean_return:.2f} {loss}"
+                        f"{greedy_text} SPS={sps}"
                     )
                 write_scalars()
                 started = time.perf_counter()
@@ -616,6 +619,11 @@ if __name__ == "__main__":
             critic = (
                 f"; the critic's Q {evaluation['q_estimate']:.2f} against a true "
                 f"{evaluation['q_true']:.2f} over {evaluation['q_steps']} steps"
+            )
+        else:  # Pendulum-v1, 200 steps: at gamma 0.99 only a step 459+ steps before a cut is known
+            critic = (
+                "; the critic's ruler judged no step: every episode was cut by the time limit, "
+                f"too soon for any step's true value to be known at gamma {args.gamma}"
             )
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "

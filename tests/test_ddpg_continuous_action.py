@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn as nn
 from scripttools import assert_user_error, read_scalars, run_in_process
+from test_critic_ruler import BLIND, assert_each_evaluation_is_printed, replay_the_saved_agent
 
 from ddpg_continuous_action import Actor, Args, Critic, ddpg_update
 
@@ -95,14 +96,35 @@ def test_script_end_to_end_save_and_reload(small_run):
     assert list(summary) == ["eval_mean_return", "train_seconds", "env_steps", "run_dir"]
     scalars = read_scalars(summary["run_dir"])
     assert sum(v for _, v in scalars["charts/episodic_length"]) == 400
-    for tag in ["qf1_loss", "qf1_values", "actor_loss"]:
-        assert scalars[f"losses/{tag}"], tag
+    for tag in ["qf1_loss", "qf1_values", "actor_loss"]:  # each episode's end, both trained
+        assert [step for step, _ in scalars[f"losses/{tag}"]] == [200, 400], tag
     assert "losses/qf2_loss" not in scalars
     assert [step for step, _ in scalars["charts/greedy_return"]] == [200, 400]
     state = torch.load(os.path.join(summary["run_dir"], "agent.pt"), weights_only=True)
     assert {key.split(".")[0] for key in state} == {"actor", "critic"}
     assert reloaded.summary["eval_mean_return"] == summary["eval_mean_return"]
     assert reloaded.summary["run_dir"].endswith("-eval")
+
+
+def test_the_logged_evaluations_are_the_saved_agent_s_and_the_blind_ruler_is_named(small_run):
+    trained, reloaded = small_run
+    run_dir = trained.summary["run_dir"]
+    scalars = read_scalars(run_dir)
+    replay = replay_the_saved_agent("ddpg_continuous_action", run_dir, "Pendulum-v1", 2)
+    logged = [value for _, value in scalars["eval/episodic_return"]]
+    np.testing.assert_allclose(logged, replay["returns"], rtol=1e-6)  # the saved actor's
+    # the last interval evaluation ran the final weights from the same seed: its one episode
+    # is the final evaluation's first
+    step, value = scalars["charts/greedy_return"][-1]
+    assert step == 400 and value == pytest.approx(replay["returns"][0], rel=1e-6)
+    assert_each_evaluation_is_printed(trained.stdout, scalars)
+    # Pendulum's 200 steps are all cut by its limit: no true value is told, the critic's ruler
+    # logs nothing, and each run's evaluation line says so (once: not the interval ones)
+    assert len(replay["true"]) == 0
+    assert not [tag for tag in scalars if tag.endswith(("q_estimate", "q_true"))]
+    for result in (trained, reloaded):
+        (line,) = [line for line in result.stdout.splitlines() if BLIND in line]
+        assert line.startswith("greedy evaluation, 2 episodes: mean return ")
 
 
 def test_the_same_seed_gives_the_same_numbers(small_run, tmp_path):

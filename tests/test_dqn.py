@@ -18,6 +18,7 @@ from scripttools import (
     run_script,
 )
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from test_critic_ruler import assert_each_evaluation_is_printed
 
 import envs  # noqa: F401  (registers WindyGrid-v0)
 from dqn import (
@@ -236,14 +237,16 @@ def test_saved_model_evaluates_again_without_training(small_run):
 def test_runs_on_box_observations(tmp_path):
     result = run_in_process(
         "dqn.py", "--env-id", "CartPole-v1", "--total-timesteps", "600", "--learning-starts",
-        "300", "--eval-episodes", "2", "--eval-interval", "300", "--runs-dir", str(tmp_path),
+        "300", "--eval-episodes", "2", "--eval-interval", "250", "--runs-dir", str(tmp_path),
     )  # fmt: skip
     summary = result.summary
     assert "eval_success_rate" not in summary and "eval_expected_return" not in summary
     scalars = read_scalars(summary["run_dir"])
     evaluated = [step for step, _ in scalars["charts/greedy_return"]]
-    assert 300 <= evaluated[0] < 400 and evaluated[1:] == [600]  # at the episode ends past them
+    # at the episode ends past steps 250 and 500 (the first between two tenths' reports)
+    assert 250 <= evaluated[0] < 300 and 500 <= evaluated[1] < 540 and len(evaluated) == 2
     assert [step for step, _ in scalars["charts/train_seconds"]] == evaluated
+    assert_each_evaluation_is_printed(result.stdout, scalars)
     assert "greedy policy" not in result.stdout
 
 

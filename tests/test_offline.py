@@ -15,6 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from scripttools import assert_user_error, read_scalars, run_in_process
+from test_critic_ruler import replay_the_evaluation
 
 import envs
 import iql
@@ -118,6 +119,64 @@ def test_advantage_weights_are_exp_beta_a_clipped_at_max_weight():
     torch.testing.assert_close(weights, torch.tensor([1.0, math.exp(3.0), math.exp(-3.0), 100.0]))
 
 
+def test_iql_actor_loss_is_the_advantage_weighted_squared_error_of_the_data_s_actions():
+    obs_space, action_space = gym.spaces.Box(-np.inf, np.inf, (3,)), gym.spaces.Box(-1, 1, (2,))
+    agent = nn.ModuleDict(
+        {
+            "actor": iql.Actor(obs_space, action_space, (4,)),
+            "critic": iql.TwinCritic(obs_space, action_space, (4,)),
+            "value": iql.ValueNetwork(obs_space, (1,)),
+        }
+    )
+    target_agent = copy.deepcopy(agent)
+    with torch.no_grad():
+        for parameter in [*agent.parameters(), *target_agent.parameters()]:
+            parameter.zero_()
+        # V(s) = s[0], as relu(s[0] + 100) - 100; the online twins say 7 and 9 everywhere, the
+        # target twins 2.5 and 1.5 (their min, 1.5, is the one to read); mu(s) = (0.5, -0.25)
+        first, last = agent["value"].network[0], agent["value"].network[2]
+        first.weight[0, 0], first.bias[0], last.weight[0, 0], last.bias[0] = 1, 100, 1, -100
+        agent["critic"].biases[-1].copy_(torch.tensor([7.0, 9.0]).view(2, 1, 1))
+        target_agent["critic"].biases[-1].copy_(torch.tensor([2.5, 1.5]).view(2, 1, 1))
+        agent["actor"].network[-1].bias.copy_(torch.atanh(torch.tensor([0.5, -0.25])))
+    data_actions = np.array([[0.0, 0.0], [1.0, -1.0], [0.5, 0.5], [-1.0, 1.0]], np.float32)
+    v = np.array([0.0, 1.0, -1.0, 2.0])
+    batch = {
+        "obs": torch.tensor(np.stack([v, np.ones(4), -np.ones(4)], 1), dtype=torch.float32),
+        "actions": torch.tensor(data_actions), "rewards": torch.zeros(4),
+        "next_obs": torch.zeros(4, 3), "terminations": torch.zeros(4, dtype=torch.bool),
+    }  # fmt: skip
+    optimizers = {name: torch.optim.Adam(agent[name].parameters(), lr=1e-3) for name in agent}
+    args = iql.Args(beta=2.0, max_weight=100.0)
+    losses = iql.iql_update(agent, target_agent, optimizers, batch, args)
+    # by hand: A = min target Q - V(s) before V's step = (1.5, 0.5, 2.5, -0.5); weights
+    # exp(2 A) = (e^3, e, e^5 = 148.4 -> 100, e^-1); squared errors summed over the action's
+    # two numbers: (0.3125, 0.8125, 0.5625, 3.8125); the loss is their weighted mean
+    weights = np.minimum(np.exp(2.0 * (1.5 - v)), 100.0)
+    squared_errors = ((np.array([0.5, -0.25]) - data_actions) ** 2).sum(axis=1)
+    np.testing.assert_allclose(squared_errors, [0.3125, 0.8125, 0.5625, 3.8125])
+    expected = np.mean(weights * squared_errors)
+    assert losses["losses/actor_loss"].item() == pytest.approx(expected, rel=1e-5)
+    assert losses["losses/advantage_weight"].item() == pytest.approx(weights.mean(), rel=1e-5)
+
+
+def test_iql_reward_scale_is_1000_over_the_spread_of_the_trajectory_returns():
+    def trajectory(rewards):  # returns 6, 10 and -4 below: the spread is 14
+        steps = len(rewards)
+        return {"observations": np.arange(2.0 * steps).reshape(steps, 2), "actions":
+                np.zeros((steps, 1)), "rewards": np.array(rewards, np.float32), "terminals":
+                np.eye(steps, dtype=bool)[-1]}  # fmt: skip
+
+    trajectories = [trajectory([1.0, 2.0, 3.0]), trajectory([10.0]), trajectory([-4.0, 0.0])]
+    data = envs.transitions(trajectories)
+    normalizer = iql.Normalizer(gym.spaces.Box(-np.inf, np.inf, (2,)))
+    normalizer.fit(data["obs"], envs.dataset_returns(trajectories))
+    assert normalizer.reward_scale.item() == pytest.approx(1000 / 14)
+    equal = [trajectory([1.0, 2.0]), trajectory([3.0])]  # no spread: rewards left as they are
+    normalizer.fit(envs.transitions(equal)["obs"], envs.dataset_returns(equal))
+    assert normalizer.reward_scale.item() == 1.0
+
+
 def test_iql_bootstraps_q_from_v_of_the_next_state_and_a_terminal_from_r_alone():
     obs_space, action_space = gym.spaces.Box(-np.inf, np.inf, (3,)), gym.spaces.Box(-1, 1, (2,))
     torch.manual_seed(0)
@@ -207,7 +266,8 @@ def runs(request, hopper_data):
 def test_the_actor_learns_to_act_as_the_data_did(runs, hopper_data):
     summary = runs["learned"].summary
     assert list(summary) == [
-        "eval_mean_return", "eval_normalized_score", "train_seconds", "updates", "run_dir",
+        "eval_mean_return", "eval_normalized_score", "train_seconds", "updates", "precision",
+        "run_dir",
     ]  # fmt: skip
     assert summary["updates"] == 2000
     assert summary["eval_normalized_score"] == pytest.approx(
@@ -242,17 +302,57 @@ def test_the_actor_learns_to_act_as_the_data_did(runs, hopper_data):
     assert len(scalars["eval/normalized_score"]) == 2
 
 
-def test_the_critic_s_ruler_is_logged(runs):
-    scalars = read_scalars(runs["learned"].summary["run_dir"])
+def test_the_critic_s_ruler_is_its_own_q_of_the_greedy_steps(runs, hopper_data):
+    run_dir = runs["learned"].summary["run_dir"]
+    scalars = read_scalars(run_dir)
     for tag in ["charts/greedy_return", "charts/normalized_score", "charts/q_estimate",
                 "charts/q_true"]:  # fmt: skip
         assert [step for step, _ in scalars[tag]] == [1000, 2000], tag
     for tag in ["eval/q_estimate", "eval/q_true"]:
         assert [step for step, _ in scalars[tag]] == [2000], tag
+    # The saved agent, reloaded here, replays the final evaluation: Q is the smaller twin's at
+    # (s, mu(s)), both fed the normalised s; IQL's read in the env's units, divided by its
+    # reward scale 1000 / (best - worst trajectory return), worked out here from the data.
+    module, state = runs["module"], torch.load(f"{run_dir}/agent.pt", weights_only=True)
+    env = module.make_env("Hopper-v5", None)
+    spaces = (env.observation_space, env.action_space)
+    agent = nn.ModuleDict({"normalizer": module.Normalizer(spaces[0]),
+                           "actor": module.Actor(*spaces, (16, 16)),
+                           "critic": module.TwinCritic(*spaces, (16, 16))})  # fmt: skip
+    scale = 1.0
+    if runs["script"] == "iql.py":
+        agent["value"] = iql.ValueNetwork(spaces[0], (16, 16))
+        returns = [float(np.sum(t["rewards"], dtype=np.float64)) for t in hopper_data["data"]]
+        scale = 1000 / (max(returns) - min(returns))
+        assert state["normalizer.reward_scale"].item() == pytest.approx(scale, rel=1e-6)
+    agent.load_state_dict(state)
+
+    def act(obs):
+        normalized = agent["normalizer"](torch.as_tensor(obs))
+        return module.greedy_action(agent["actor"], normalized, torch.device("cpu"))
+
+    def q_of(obs, actions):
+        return agent["critic"](agent["normalizer"](obs), actions).min(dim=0).values / scale
+
+    replay = replay_the_evaluation(env, act, q_of, 2, 1 + 10_000, 0.99)  # --seed 1's
+    logged = [value for _, value in scalars["eval/episodic_return"]]
+    np.testing.assert_allclose(logged, replay["returns"], rtol=1e-5)  # the same two episodes
+    assert scalars["eval/q_estimate"][0][1] == pytest.approx(replay["q"].mean(), rel=1e-5)
+    assert scalars["eval/q_true"][0][1] == pytest.approx(replay["true"].mean(), rel=1e-5)
+    # the interval evaluation at 2000 ran the same weights on the first of those episodes
+    first = replay["judged"][0]
+    values = {tag: dict(scalars[f"charts/{tag}"])[2000] for tag in
+              ("greedy_return", "normalized_score", "q_estimate", "q_true")}  # fmt: skip
+    assert values["greedy_return"] == pytest.approx(replay["returns"][0], rel=1e-5)
+    assert values["normalized_score"] == pytest.approx(
+        envs.normalized_score("Hopper-v5", replay["returns"][0]), rel=1e-5
+    )
+    assert values["q_estimate"] == pytest.approx(replay["q"][:first].mean(), rel=1e-5)
+    assert values["q_true"] == pytest.approx(replay["true"][:first].mean(), rel=1e-5)
     # the greedy episodes fall (terminate): every step of the 2 is judged
     line = next(line for line in runs["learned"].stdout.splitlines() if "the critic's Q" in line)
     length, judged = re.search(r"mean length ([\d.]+); .* over (\d+) steps$", line).groups()
-    assert int(judged) == 2 * float(length)
+    assert int(judged) == 2 * float(length) == sum(replay["judged"])
 
 
 def test_the_saved_model_reloaded_evaluates_to_the_same_return(runs):

@@ -19,6 +19,7 @@ from scripttools import (
     read_scalars,
     run_in_process,
 )
+from test_critic_ruler import BLIND, assert_each_evaluation_is_printed, replay_the_saved_agent
 
 import envs
 from td3_continuous_action import (
@@ -39,6 +40,7 @@ TINY = ["--env-id", "Pendulum-v1", "--total-timesteps", "400", "--learning-start
         "--eval-episodes", "2"]  # fmt: skip
 # evaluations at steps 200 and 400, of one episode each (the final one has --eval-episodes)
 INTERVAL = ["--eval-interval", "200", "--interval-eval-episodes", "1"]
+TWIN_LOSSES = ["losses/qf_loss", "losses/qf1_loss", "losses/qf2_loss"]
 
 
 class UnboundedActions(gym.Env):
@@ -182,13 +184,36 @@ def test_script_end_to_end(small_run):
     scalars = read_scalars(summary["run_dir"])
     assert sum(v for _, v in scalars["charts/episodic_length"]) == 400
     for tag in ["qf1_loss", "qf2_loss", "qf1_values", "qf2_values", "qf_loss", "actor_loss"]:
-        assert scalars[f"losses/{tag}"], tag
+        assert [step for step, _ in scalars[f"losses/{tag}"]] == [200, 400], tag  # both trained
+    for both, first, second in zip(*(scalars[tag] for tag in TWIN_LOSSES), strict=True):
+        assert both[1] == pytest.approx((first[1] + second[1]) / 2, rel=1e-6)  # the twins' mean
     assert [step for step, _ in scalars["charts/greedy_return"]] == [200, 400]
     assert scalars["charts/SPS"]
     evals = [v for _, v in scalars["eval/episodic_return"]]
     assert len(evals) == 2 and np.mean(evals) == pytest.approx(summary["eval_mean_return"])
     run_files = os.listdir(summary["run_dir"])
     assert "agent.pt" in run_files and not any(f.endswith(".partial") for f in run_files)
+
+
+def test_the_logged_evaluations_are_the_saved_agent_s_and_the_blind_ruler_is_named(small_run):
+    trained, reloaded = small_run
+    run_dir = trained.summary["run_dir"]
+    scalars = read_scalars(run_dir)
+    replay = replay_the_saved_agent("td3_continuous_action", run_dir, "Pendulum-v1", 2)
+    logged = [value for _, value in scalars["eval/episodic_return"]]
+    np.testing.assert_allclose(logged, replay["returns"], rtol=1e-6)  # the saved actor's
+    # the last interval evaluation ran the final weights from the same seed: its one episode
+    # is the final evaluation's first
+    step, value = scalars["charts/greedy_return"][-1]
+    assert step == 400 and value == pytest.approx(replay["returns"][0], rel=1e-6)
+    assert_each_evaluation_is_printed(trained.stdout, scalars)
+    # Pendulum's 200 steps are all cut by its limit: no true value is told, the critic's ruler
+    # logs nothing, and each run's evaluation line says so (once: not the interval ones)
+    assert len(replay["true"]) == 0
+    assert not [tag for tag in scalars if tag.endswith(("q_estimate", "q_true"))]
+    for result in (trained, reloaded):
+        (line,) = [line for line in result.stdout.splitlines() if BLIND in line]
+        assert line.startswith("greedy evaluation, 2 episodes: mean return ")
 
 
 def test_the_saved_actor_and_critics_evaluate_again_to_the_same_return(small_run):
