@@ -606,7 +606,7 @@ if __name__ == "__main__":
                         scalars.append(("charts/q_estimate", greedy["q_estimate"], global_step))
                         scalars.append(("charts/q_true", greedy["q_true"], global_step))
                     scalars.append(("charts/train_seconds", train_seconds, global_step))
-                if report or time.perf_counter() - last_print >= 30.0:
+                if report or evaluate_now or time.perf_counter() - last_print >= 30.0:
                     reported_progress, last_print = progress, time.perf_counter()
                     greedy_text = (
                         f" greedy_return={greedy['mean_return']:.2f}" if evaluate_now else ""
@@ -644,6 +644,11 @@ if __name__ == "__main__":
             critic = (
                 f"; the critic's Q {evaluation['q_estimate']:.2f} against a true "
                 f"{evaluation['q_true']:.2f} over {evaluation['q_steps']} steps"
+            )
+        elif q_value is not None:  # every episode cut by the time limit long before its end
+            critic = (
+                "; the critic's ruler judged no step: every episode was cut by the time limit, "
+                f"too soon for any step's true value to be known at gamma {args.gamma}"
             )
         print(
             f"greedy evaluation, {args.eval_episodes} episodes: mean return "
