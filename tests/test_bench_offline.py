@@ -16,6 +16,7 @@ def load_benchmark():
 
 
 def test_tiny_run_prints_the_table():
+    # CQL's blocks a tenth of --updates, at least 1, its warm-up shortened alike (rounded up)
     result = run_in_process(SCRIPT, "--rounds", "2", "--updates", "4", "--warmup-updates", "2",
                             check=False)  # fmt: skip
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
@@ -24,21 +25,30 @@ def test_tiny_run_prints_the_table():
         "| TD3+BC | baseline",
         "| IQL | ours fp32 |",
         "| IQL | baseline",
+        "| CQL | ours fp32 |",
+        "| CQL | baseline",
     ):
         assert row in result.stdout
+    assert "TD3+BC and IQL 4 updates (after 2 untimed); CQL 1 update (after 1 untimed)" in (
+        result.stdout
+    )
     assert "matmul floor" in result.stdout and "load average at start" in result.stdout
 
 
-@pytest.mark.parametrize("algorithm", ["td3_bc", "iql"])
+@pytest.mark.parametrize("algorithm", ["td3_bc", "iql", "cql"])
 def test_flop_count_is_torchs(algorithm):
     # The hand count against torch's FlopCounterMode over two of our updates (TD3+BC: one with
     # the actor's step, one without).
     from torch.utils.flop_counter import FlopCounterMode
 
     bench = load_benchmark()
+    if algorithm == "cql":  # the benchmark's CQL shapes are cql.py's defaults (CORL's hopper)
+        args = bench.cql.Args()
+        assert (args.hidden_sizes, args.cql_n_actions) == (bench.CQL_HIDDEN, bench.CQL_N_ACTIONS)
+        assert round(bench.cql_flops() / 1e9, 2) == 13.49  # cql.py's count, above cql_update
     run = bench.ours(algorithm, bench.make_data(0), 0)
     run(1)
     with FlopCounterMode(display=False) as counter:
         run(2)
-    expected = bench.td3_bc_flops() if algorithm == "td3_bc" else bench.iql_flops()
+    expected = bench.FLOPS[algorithm]()
     assert counter.get_total_flops() == 2 * expected
