@@ -30,6 +30,8 @@ import warnings
 from dataclasses import dataclass
 from typing import Annotated
 
+import envs
+
 import gymnasium as gym
 import huggingface_hub
 import imageio.v3 as iio
@@ -46,8 +48,6 @@ from PIL import Image
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from transformers import DecisionTransformerModel
-
-import envs
 
 
 @dataclass

@@ -27,6 +27,8 @@ import warnings
 from dataclasses import dataclass
 from typing import Literal
 
+import envs
+
 import gymnasium as gym
 import huggingface_hub
 import imageio.v3 as iio
@@ -37,8 +39,6 @@ import transformers
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 from transformers import DecisionTransformerConfig, DecisionTransformerModel
-
-import envs
 
 
 @dataclass

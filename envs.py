@@ -32,6 +32,21 @@ import time
 import warnings
 from typing import Any, get_args
 
+
+def quiet_interrupt(exc_type, exc, traceback, default_hook=sys.excepthook) -> None:
+    """sys.excepthook of every script (importing this module sets it, before its own and the
+    script's slower imports): a Ctrl-C before the training loop, during the imports or while
+    the data loads, has nothing of the run to keep, so it is one line and exit status 130, not
+    a traceback. Inside the loop the scripts catch it themselves."""
+    if not issubclass(exc_type, KeyboardInterrupt):
+        return default_hook(exc_type, exc, traceback)
+    print("interrupted before training began", file=sys.stderr, flush=True)
+    os._exit(130)  # an exception raised in an excepthook would print one more traceback
+
+
+sys.excepthook = quiet_interrupt
+
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -917,19 +932,6 @@ def signals_held():
             signal.signal(sig, handler)
     if caught:
         signal.raise_signal(caught[0])  # to the handler it was meant for
-
-
-def quiet_interrupt(exc_type, exc, traceback, default_hook=sys.excepthook) -> None:
-    """sys.excepthook of every script (importing this module sets it): a Ctrl-C before the
-    training loop, while the data loads say, has nothing of the run to keep, so it is one line
-    and exit status 130, not a traceback. Inside the loop the scripts catch it themselves."""
-    if not issubclass(exc_type, KeyboardInterrupt):
-        return default_hook(exc_type, exc, traceback)
-    print("interrupted before training began", file=sys.stderr, flush=True)
-    os._exit(130)  # an exception raised in an excepthook would print one more traceback
-
-
-sys.excepthook = quiet_interrupt
 
 
 if "WindyGrid-v0" not in gym.registry:

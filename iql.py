@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from importlib.util import find_spec
 from typing import Annotated, Literal
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -35,8 +37,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-
-import envs
 
 
 @dataclass

@@ -30,6 +30,8 @@ from collections import deque
 from dataclasses import dataclass
 from importlib.util import find_spec
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -37,8 +39,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-
-import envs
 
 
 @dataclass

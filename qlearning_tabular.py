@@ -22,12 +22,12 @@ from dataclasses import dataclass
 from importlib.util import find_spec
 from typing import Annotated
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-
-import envs
 
 
 @dataclass

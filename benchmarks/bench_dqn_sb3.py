@@ -25,9 +25,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+import envs  # noqa: E402
+
 from scripttools import read_scalars  # noqa: E402
 
-import envs  # noqa: E402
 from dqn import greedy_action  # noqa: E402
 
 THRESHOLD, EVAL_INTERVAL, EVAL_EPISODES = 475.0, 10_000, 10

@@ -33,9 +33,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
-from scripttools import parse_summary  # noqa: E402
-
 import envs  # noqa: E402
+
+from scripttools import parse_summary  # noqa: E402
 
 EVAL_EPISODES = 10
 OURS_FLAGS = "--env-id Hopper-v5 --eval-episodes 10"

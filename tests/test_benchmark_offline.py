@@ -3,10 +3,10 @@ own name), --datasets, the datasets' reference rows, and one sweep's table end t
 
 import pickle
 
+import envs
+
 import numpy as np
 from scripttools import assert_user_error, run_script
-
-import envs
 
 BC = "td3_bc.py --alpha 0 --exp-name bc"
 TINY = "--total-updates 20 --hidden-sizes 8 --batch-size 8 --eval-interval 0 --eval-episodes 1"

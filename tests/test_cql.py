@@ -7,6 +7,8 @@ import math
 import os
 import pickle
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -18,7 +20,6 @@ from torch.distributions import AffineTransform, Normal, TanhTransform, Transfor
 from torch.utils.flop_counter import FlopCounterMode
 
 import cql
-import envs
 
 TINY = ["--hidden-sizes", "16", "16", "--batch-size", "32"]
 TINY_EVAL = ["--interval-eval-episodes", "1", "--eval-episodes", "2"]

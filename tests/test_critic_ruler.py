@@ -7,14 +7,14 @@ import math
 import os
 import re
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
 from scripttools import read_scalars, run_in_process
-
-import envs
 
 
 def test_true_values_of_a_terminated_episode_are_its_returns_to_go():

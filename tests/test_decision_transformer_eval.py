@@ -13,6 +13,8 @@ import sys
 import threading
 from pathlib import Path
 
+import envs
+
 import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
@@ -32,7 +34,6 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from transformers import DecisionTransformerConfig, DecisionTransformerModel, GPT2Config, GPT2Model
 from transformers.utils import logging as transformers_logging
 
-import envs
 from decision_transformer_eval import (
     Args,
     action_metrics,

@@ -12,6 +12,8 @@ import threading
 import time
 from pathlib import Path
 
+import envs
+
 import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
@@ -32,7 +34,6 @@ from transformers import DecisionTransformerModel
 from transformers.utils import logging as transformers_logging
 
 import decision_transformer_eval
-import envs
 from decision_transformer_train import (
     Args,
     action_mse,

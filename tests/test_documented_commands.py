@@ -18,13 +18,14 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import envs  # noqa: F401  (registers WindyGrid-v0)
+
 import gymnasium as gym
 import pytest
 import tyro
 from scripttools import ROOT
 
 import benchmark
-import envs  # noqa: F401  (registers WindyGrid-v0)
 
 DOCS = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").glob("*.md"))]
 OPERATORS = {"&&", "||", "|", ";", "&"}

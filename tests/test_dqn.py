@@ -4,6 +4,8 @@ import errno
 import os
 import signal
 
+import envs  # noqa: F401  (registers WindyGrid-v0)
+
 import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
@@ -20,7 +22,6 @@ from scripttools import (
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from test_critic_ruler import assert_each_evaluation_is_printed
 
-import envs  # noqa: F401  (registers WindyGrid-v0)
 from dqn import (
     Args,
     QNetwork,

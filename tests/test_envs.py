@@ -5,13 +5,13 @@ import sys
 import warnings
 from pathlib import Path
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 from scripttools import ROOT
-
-import envs
 
 UP, DOWN, LEFT, RIGHT = range(4)
 

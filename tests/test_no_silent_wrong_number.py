@@ -7,13 +7,13 @@ import errno
 import math
 import os
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from scripttools import assert_user_error, read_scalars, run_in_process
-
-import envs
 
 TABULAR = ["qlearning_tabular", "dqn", "reinforce", "a2c", "ppo"]  # WindyGrid by default
 CONTINUOUS = ["ppo_continuous_action", "ddpg_continuous_action", "td3_continuous_action",

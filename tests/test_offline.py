@@ -8,6 +8,8 @@ import os
 import pickle
 import re
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -17,7 +19,6 @@ import torch.nn.functional as F
 from scripttools import assert_user_error, read_scalars, run_in_process
 from test_critic_ruler import replay_the_evaluation
 
-import envs
 import iql
 import td3_bc
 

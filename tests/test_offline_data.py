@@ -11,6 +11,8 @@ import sys
 import warnings
 from pathlib import Path
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -20,7 +22,6 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from scripttools import assert_user_error, read_scalars, run_in_process
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import envs
 import td3_bc
 
 MINARI_ID = "test/hopper/tiny-v0"

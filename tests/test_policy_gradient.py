@@ -10,6 +10,8 @@ import sys
 import time
 import warnings
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -24,7 +26,6 @@ from scripttools import (
 )
 
 import a2c
-import envs
 import reinforce
 
 SCRIPTS = [reinforce, a2c]

@@ -5,6 +5,8 @@ import os
 import signal
 import warnings
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -18,7 +20,6 @@ from scripttools import (
 )
 
 import a2c
-import envs
 import ppo
 
 

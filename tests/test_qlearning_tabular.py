@@ -6,6 +6,8 @@ import os
 import re
 import signal
 
+import envs
+
 import numpy as np
 import pytest
 import torch
@@ -18,7 +20,6 @@ from scripttools import (
     run_in_process,
 )
 
-import envs
 from qlearning_tabular import (
     Args,
     budget_spent,

@@ -7,6 +7,8 @@ import os
 import re
 import signal
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -22,7 +24,6 @@ from scripttools import (
 from test_critic_ruler import BLIND, assert_each_evaluation_is_printed, replay_the_saved_agent
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
-import envs
 from sac_continuous_action import Actor, Args, TwinCritic, sac_update, squashed_gaussian
 
 OBS = gym.spaces.Box(-np.inf, np.inf, (3,))

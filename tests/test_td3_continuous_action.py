@@ -7,6 +7,8 @@ import os
 import re
 import signal
 
+import envs
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -21,7 +23,6 @@ from scripttools import (
 )
 from test_critic_ruler import BLIND, assert_each_evaluation_is_printed, replay_the_saved_agent
 
-import envs
 from td3_continuous_action import (
     Actor,
     Args,

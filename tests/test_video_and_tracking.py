@@ -5,6 +5,8 @@ import os
 import sys
 from pathlib import Path
 
+import envs
+
 import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
@@ -19,8 +21,6 @@ from scripttools import (
     wandb_history,
 )
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-import envs
 
 SCRIPTS = ["qlearning_tabular", "reinforce", "a2c", "ppo"]  # tests/test_dqn.py has dqn.py's
 ALL_SCRIPTS = [*SCRIPTS, "dqn", "ppo_continuous_action", "td3_continuous_action",
