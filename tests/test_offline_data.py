@@ -364,13 +364,18 @@ TINY_RUN = ["--hidden-sizes", "8", "--batch-size", "8", "--eval-interval", "0",
             "--eval-episodes", "1", "--max-episode-steps", "5"]  # fmt: skip
 
 
-def test_a_short_offline_run_logs_its_losses_and_records_its_data(tmp_path):
+OFFLINE_SCRIPTS = ("td3_bc.py", "iql.py", "cql.py")
+
+
+def test_a_short_offline_run_logs_its_losses_and_records_its_data(store, tmp_path):
     path = write_pickle(tmp_path / "data.pkl", d4rl_trajectories())
     fingerprint = envs.dataset_fingerprint(envs.load_dataset(path))
-    for script in ("td3_bc.py", "iql.py"):
+    # the same episodes as a pickle and from the Minari store: one fingerprint
+    assert envs.dataset_fingerprint(envs.load_dataset(MINARI_ID)) == fingerprint
+    for script, name in zip(OFFLINE_SCRIPTS, (path, MINARI_ID, path), strict=True):
         runs = tmp_path / script
         result = run_in_process(
-            script, "--dataset", path, "--total-updates", "20", *TINY_RUN, "--runs-dir", str(runs)
+            script, "--dataset", name, "--total-updates", "20", *TINY_RUN, "--runs-dir", str(runs)
         )
         assert f"sha256:{fingerprint}" in result.stdout
         scalars = read_scalars(result.summary["run_dir"])
@@ -381,13 +386,13 @@ def test_a_short_offline_run_logs_its_losses_and_records_its_data(tmp_path):
         accumulator = EventAccumulator(result.summary["run_dir"], size_guidance={"tensors": 0})
         accumulator.Reload()
         (event,) = accumulator.Tensors("dataset/text_summary")
-        assert event.tensor_proto.string_val[0].decode() == f"{path} sha256:{fingerprint}"
+        assert event.tensor_proto.string_val[0].decode() == f"{name} sha256:{fingerprint}"
 
 
 def test_offline_flags_that_cannot_work_are_one_line_and_no_run_folder(store, tmp_path):
     path, runs = write_pickle(tmp_path / "data.pkl", d4rl_trajectories()), tmp_path / "runs"
     steps = sum(steps for steps, _ in EPISODES)
-    for script in ("td3_bc.py", "iql.py"):
+    for script in OFFLINE_SCRIPTS:
         result = run_in_process(
             script, "--dataset", path, *TINY_RUN, "--batch-size", "1000", "--runs-dir", str(runs),
             check=False,
