@@ -629,11 +629,7 @@ def allocate(make, needed: int, what: str):
     starts, where that is more memory than is available (Linux's MemAvailable) or than this
     process may take (`ulimit -v`). NumPy reserves a large array at once but takes its pages
     as it fills: past the memory it would fail, or be killed, hours into the run."""
-    available = None
-    with contextlib.suppress(OSError, KeyError, ValueError):  # not Linux: the limit alone
-        with open("/proc/meminfo") as meminfo:
-            fields = dict(line.split(":", 1) for line in meminfo)
-        available = int(fields["MemAvailable"].split()[0]) * 1024
+    available = available_memory()
     if available is None or needed <= available:
         with contextlib.suppress(MemoryError):
             return make()
@@ -751,13 +747,21 @@ def load_dataset(name: str, env_id: str | None = None) -> list[dict]:
     ]
 
 
-def available_memory_text() -> str:
-    """How much memory is available (Linux's MemAvailable), for an error line."""
-    with contextlib.suppress(OSError, KeyError, ValueError):
+def available_memory() -> int | None:
+    """Bytes of memory available (Linux's MemAvailable); None where the system does not say."""
+    with contextlib.suppress(OSError, KeyError, ValueError):  # not Linux
         with open("/proc/meminfo") as meminfo:
             fields = dict(line.split(":", 1) for line in meminfo)
-        return f"{int(fields['MemAvailable'].split()[0]) * 1024 / 1e6:,.0f} MB are available"
-    return "this process could not allocate it"
+        return int(fields["MemAvailable"].split()[0]) * 1024
+    return None
+
+
+def available_memory_text() -> str:
+    """How much memory is available, for an error line."""
+    available = available_memory()
+    if available is None:
+        return "this process could not allocate it"
+    return f"{available / 1e6:,.0f} MB are available"
 
 
 def check_dataset(
