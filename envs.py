@@ -880,7 +880,7 @@ def transitions(trajectories: list, name: str = "the dataset") -> dict:
     needed = 2 * steps * 4 * (2 * obs_size + action_size + 1)
 
     def build():
-        for trajectory, flags in zip(trajectories, list(columns["terminations"]), strict=True):
+        for trajectory, flags in zip(trajectories, columns["terminations"], strict=True):
             kept = len(flags)
             obs = np.asarray(trajectory["observations"], dtype=np.float32)
             if "next_observations" in trajectory:
