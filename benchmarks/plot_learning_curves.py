@@ -11,10 +11,15 @@ common grid of steps that every seed covers, with a 95% bootstrap band (eval_sta
 algorithm on different datasets (an offline run's text summary `dataset`) are curves of their
 own, labelled with the dataset. An offline run's steps are updates, an online run's
 environment steps: a picture has one x axis, so where the inputs hold both, the offline runs
-are left out, in one printed line that names them and their algorithms.
+are left out, in one printed line that names them and their algorithms. `--dataset` keeps
+the offline runs of one dataset (its file's name or its fingerprint's first digits);
+`--panels` draws each algorithm in a panel of its own, its tags side by side in one colour each
+(a critic's `charts/q_estimate` beside `charts/q_true`, the same colours in every panel).
 
     python benchmarks/plot_learning_curves.py runs/hopper sb3_logs/Hopper-v5=rollout/ep_rew_mean \\
         --env-id Hopper-v5 --out docs/hopper_learning_curves.png
+    python benchmarks/plot_learning_curves.py runs=charts/q_estimate runs=charts/q_true \\
+        --dataset hopper-replay.pkl --panels --out critics.png
 """
 
 import sys
@@ -39,6 +44,10 @@ class Args:
     """the scalar drawn for inputs given without =TAG"""
     algorithms: tuple[str, ...] = ()
     """draw only these algorithms (exp names, SB3's tb_log_names; default: every one found)"""
+    dataset: str | None = None
+    """draw only the offline runs of this dataset (its file name, or its fingerprint's start)"""
+    panels: bool = False
+    """one panel per algorithm (in --algorithms' order), its tags in one colour each"""
     title: str | None = None
     """the picture's title (default: the env id and the budget)"""
     max_steps: int | None = None
@@ -55,9 +64,17 @@ class Args:
     """seed of the bootstrap bands"""
 
 
-def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
+def of_dataset(record, dataset: str) -> bool:
+    """Whether an offline run's dataset record (name, fingerprint) is the one named."""
+    return record is not None and (
+        dataset in (record[0], eval_stats.basename(record[0])) or record[1].startswith(dataset)
+    )
+
+
+def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None, dataset=None):
     """(algorithm, tag, dataset fingerprint or None) -> [(steps, values) per seed], the names
-    of each fingerprint's dataset, and lines saying what was left out."""
+    of each fingerprint's dataset, and lines saying what was left out. `dataset`: only the
+    runs of that dataset (others left out without a line: a filter, as `algorithms`)."""
     groups, names, notes = {}, {}, []
     for given in inputs:
         folder, _, tag = given.partition("=")
@@ -75,6 +92,8 @@ def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
             except (LookupError, eval_stats.CorruptEventFile, OSError) as error:
                 notes.append(f"{run.path}: left out ({error})")
                 continue
+            if dataset is not None and not of_dataset(record, dataset):
+                continue
             if tag not in scalars:
                 notes.append(f"{run.path}: left out (no {tag} scalars)")
                 continue
@@ -90,7 +109,10 @@ def curves_of(inputs, env_id, default_tag, algorithms, max_steps=None):
                 names.setdefault(fingerprint, set()).add(record[0])
             groups.setdefault((run.algorithm, tag, fingerprint), []).append((steps, values))
     if not groups:
-        raise SystemExit(f"error: no {env_id} runs with the tags asked for in {', '.join(inputs)}")
+        of = f" of dataset {dataset}" if dataset is not None else ""
+        raise SystemExit(
+            f"error: no {env_id} runs{of} with the tags asked for in {', '.join(inputs)}"
+        )
     return groups, names, notes
 
 
@@ -128,17 +150,29 @@ if __name__ == "__main__":
     if args.max_steps is not None and args.max_steps < 1:
         raise SystemExit("error: --max-steps must be at least 1")
     groups, names, notes = curves_of(
-        args.inputs, args.env_id, args.tag, args.algorithms, args.max_steps
+        args.inputs, args.env_id, args.tag, args.algorithms, args.max_steps, args.dataset
     )
     groups, left_out = one_axis(groups)
     offline = any(key[2] is not None for key in groups)
     unit = "updates" if offline else "steps"
     labels = curve_labels(groups, names)
-    colors = eval_stats.algorithm_colors(labels.values())
-    figure, (ax,) = eval_stats.new_figure(1, 7.5, 4.6)
+    # a panel per algorithm (and dataset), or one for all; in a panel of its own an algorithm's
+    # tags are told apart by colour, the same tag the same colour in every panel
+    order = {name: i for i, name in enumerate(args.algorithms)}
+    panel_keys = sorted(
+        {(key[0], key[2]) for key in groups} if args.panels else {None},
+        key=lambda panel: (order.get(panel[0], len(order)), panel[0]) if panel else 0,
+    )
+    colors = eval_stats.algorithm_colors(
+        {key[1] for key in groups} if args.panels else labels.values()
+    )
+    figure, axes = eval_stats.new_figure(
+        len(panel_keys), 7.5 if len(panel_keys) == 1 else 0.6 + 3.2 * len(panel_keys), 4.6
+    )
     longest = 0
     for key, curves in groups.items():
         label, tag = labels[key], key[1]
+        ax = axes[panel_keys.index((key[0], key[2]) if args.panels else None)]
         rng = eval_stats.rng_for(args.seed, "curve", args.env_id, label)
         (lines,) = eval_stats.learning_curves(curves, rng, tag == eval_stats.TRAIN_TAG, False)
         if len(curves) == 1:
@@ -147,10 +181,12 @@ if __name__ == "__main__":
             shown = f"{len(curves)} seeds one by one: no step all reach"
         else:
             shown = f"IQM of {len(curves)} seeds"
+        color = colors[tag if args.panels else label]
+        name = f"{tag} ({shown})" if args.panels else f"{label}, {tag} ({shown})"
         for i, line in enumerate(lines):
-            eval_stats.draw_band(
-                ax, *line, colors[label], f"{label}, {tag} ({shown})" if i == 0 else "_nolegend_"
-            )
+            eval_stats.draw_band(ax, *line, color, name if i == 0 else "_nolegend_")
+        if args.panels:
+            ax.set_title(label.replace(f" {tag}", ""), fontsize=9)
         last_step = max(int(steps[-1]) for steps, _ in curves)
         longest = max(longest, last_step)
         final = lines[0][1][-1] if len(lines) == 1 else None
@@ -161,17 +197,23 @@ if __name__ == "__main__":
     for item in args.reference:
         name, _, value = item.rpartition("=")
         try:
-            ax.axhline(float(value), color="black", lw=0.8, ls=":")
+            value = float(value)
         except ValueError:
             name = ""
         if not name:
             raise SystemExit(f"error: --reference {item!r}: expected NAME=VALUE")
-        ax.annotate(name, (0, float(value)), xycoords=("axes fraction", "data"), fontsize=7,
-                    xytext=(3, 2), textcoords="offset points")  # fmt: skip
-    ax.set_xlabel(args.xlabel or (eval_stats.UPDATES_AXIS if offline else eval_stats.STEPS_AXIS))
-    ax.set_ylabel(args.ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+        for ax in axes:
+            ax.axhline(value, color="black", lw=0.8, ls=":")
+            ax.annotate(name, (0, value), xycoords=("axes fraction", "data"), fontsize=7,
+                        xytext=(3, 2), textcoords="offset points")  # fmt: skip
+    for i, ax in enumerate(axes):
+        ax.set_xlabel(
+            args.xlabel or (eval_stats.UPDATES_AXIS if offline else eval_stats.STEPS_AXIS)
+        )
+        if i == 0:
+            ax.set_ylabel(args.ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7 if len(axes) == 1 else 6, loc="lower right")
     figure.suptitle(
         args.title or f"{args.env_id}, {longest:,} {unit}: learning curves (bands: 95% CI)"
     )

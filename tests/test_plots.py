@@ -103,6 +103,55 @@ def test_offline_runs_are_never_drawn_on_an_axis_of_environment_steps(tmp_path):
     assert "left out" not in offline.stdout
 
 
+def png_size(path):
+    """(width, height) in pixels, from a PNG's IHDR chunk."""
+    header = path.read_bytes()[16:24]
+    return int.from_bytes(header[:4], "big"), int.from_bytes(header[4:], "big")
+
+
+def test_panels_draw_each_algorithm_of_one_dataset_beside_its_own_truth(tmp_path):
+    """--dataset keeps one dataset's runs (by file name or fingerprint); --panels gives each
+    algorithm a panel holding its tags, as the four-critics picture draws them."""
+    runs = tmp_path / "runs"
+    datasets = {"medium": "0123456789abcdef", "replay": "fedcba9876543210"}
+    for seed in range(2):
+        for name, fingerprint in datasets.items():
+            for algorithm, estimate in (("td3_bc", 0.5), ("cql", 0.1), ("iql", 1.0)):
+                truth = 200.0 if name == "medium" else 300.0
+                scalars = {  # the estimate a fixed fraction of the truth, + seed
+                    "charts/q_estimate": [(s, estimate * truth + seed) for s in (1000, 2000)],
+                    "charts/q_true": [(s, truth + seed) for s in (1000, 2000)],
+                }
+                record = f"/data/hopper-{name}.pkl sha256:{fingerprint}"
+                write_run(runs / name / f"Hopper-v5__{algorithm}__{seed}__1", scalars, record)
+    tags = [f"{runs}=charts/q_estimate", f"{runs}=charts/q_true"]
+    out = tmp_path / "critics.png"
+    for dataset in ("hopper-replay.pkl", "fedcba98"):
+        result = run_in_process(
+            CURVES, *tags, "--dataset", dataset, "--panels", "--algorithms", "td3_bc", "cql",
+            "--out", str(out), check=False,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        lines = [line for line in result.stdout.splitlines() if " runs, updates up to " in line]
+        assert sorted(lines) == [  # the IQM of 300 and 301 (x0.1, x0.5 for the estimates)
+            "cql charts/q_estimate: charts/q_estimate, 2 runs, updates up to 2,000, "
+            "last point 30.5",
+            "cql charts/q_true: charts/q_true, 2 runs, updates up to 2,000, last point 300.5",
+            "td3_bc charts/q_estimate: charts/q_estimate, 2 runs, updates up to 2,000, "
+            "last point 150.5",
+            "td3_bc charts/q_true: charts/q_true, 2 runs, updates up to 2,000, last point 300.5",
+        ]
+        assert png_size(out) == (int((0.6 + 3.2 * 2) * 100), 460)  # two panels
+        out.unlink()
+    one = run_in_process(
+        CURVES, *tags, "--dataset", "hopper-medium.pkl", "--out", str(out), check=False
+    )  # without --panels: the three algorithms' six curves on one axis
+    assert one.returncode == 0, one.stderr
+    assert png_size(out) == (750, 460) and one.stdout.count(" runs, updates up to ") == 6
+    none = run_in_process(CURVES, *tags, "--dataset", "expert.pkl", "--out", str(out), check=False)
+    assert none.returncode == 1 and none.stderr.startswith("error: no Hopper-v5 runs of dataset")
+
+
 def test_learning_curves_without_matching_runs_is_one_error_line(runs, tmp_path):
     result = run_in_process(
         CURVES,
