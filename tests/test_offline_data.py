@@ -372,7 +372,8 @@ def test_a_short_offline_run_logs_its_losses_and_records_its_data(store, tmp_pat
     fingerprint = envs.dataset_fingerprint(envs.load_dataset(path))
     # the same episodes as a pickle and from the Minari store: one fingerprint
     assert envs.dataset_fingerprint(envs.load_dataset(MINARI_ID)) == fingerprint
-    for script, name in zip(OFFLINE_SCRIPTS, (path, MINARI_ID, path), strict=True):
+    # td3_bc.py from the pickle, iql.py and cql.py from the Minari store
+    for script, name in zip(OFFLINE_SCRIPTS, (path, MINARI_ID, MINARI_ID), strict=True):
         runs = tmp_path / script
         result = run_in_process(
             script, "--dataset", name, "--total-updates", "20", *TINY_RUN, "--runs-dir", str(runs)
