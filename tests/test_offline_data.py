@@ -451,3 +451,27 @@ def test_bf16_keeps_the_outputs_in_fp32_and_the_run_says_its_precision(tmp_path)
         "--runs-dir", str(tmp_path / "runs"),
     )  # fmt: skip
     assert result.summary["precision"] == "bf16" and "precision bf16 (" in result.stdout
+
+
+def test_subsample_dataset_keeps_every_nth_trajectory_whole_and_never_overwrites(tmp_path):
+    trajectories = [trajectory for seed in range(3) for trajectory in d4rl_trajectories(seed)]
+    source = write_pickle(tmp_path / "replay.pkl", trajectories)  # 9 trajectories
+    tool = Path(__file__).resolve().parent.parent / "benchmarks" / "subsample_dataset.py"
+    out = tmp_path / "replay-4th.pkl"
+    run = [sys.executable, str(tool), source, "--every", "4", "--out", str(out)]
+    result = subprocess.run(run, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    kept = envs.load_dataset(str(out))
+    assert len(kept) == 3  # trajectories 0, 4 and 8
+    for trajectory, original in zip(kept, trajectories[::4], strict=True):
+        assert trajectory.keys() == original.keys()
+        for key, values in original.items():
+            np.testing.assert_array_equal(trajectory[key], values)
+    steps = sum(len(trajectory["rewards"]) for trajectory in kept)
+    assert f"3 trajectories, {steps} steps" in result.stdout
+    assert f"sha256:{envs.dataset_fingerprint(kept)}" in result.stdout
+    written = out.read_bytes()
+    assert_user_error(subprocess.run(run, capture_output=True, text=True), "exists")
+    assert out.read_bytes() == written and not (tmp_path / "replay-4th.pkl.partial").exists()
+    run[4] = "0"
+    assert_user_error(subprocess.run(run, capture_output=True, text=True), "--every")
