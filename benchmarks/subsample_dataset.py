@@ -11,7 +11,6 @@ written whole or not at all, and an existing file is never overwritten.
 """
 
 import os
-import pickle
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,8 @@ import tyro
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import envs  # noqa: E402
+
+from ppo_continuous_action import save_dataset  # noqa: E402  (--save-dataset's writer)
 
 
 @dataclass
@@ -36,8 +37,10 @@ class Args:
 
 
 def subsample(trajectories: list[dict], every: int) -> list[dict]:
-    """Every `every`-th trajectory, from the first, whole and in order."""
-    return trajectories[::every]
+    """Every `every`-th trajectory, from the first, whole and in order (each column an array,
+    as D4RL's layout has it and as the writer sizes it)."""
+    kept = trajectories[::every]
+    return [{key: np.asarray(values) for key, values in trajectory.items()} for trajectory in kept]
 
 
 def describe(trajectories: list[dict]) -> str:
@@ -60,16 +63,7 @@ def main(args: Args) -> None:
         raise SystemExit(f"error: --out {args.out}: no such folder {folder}")
     trajectories = envs.load_dataset(args.dataset)
     kept = subsample(trajectories, args.every)
-    partial = f"{args.out}.partial"
-    try:
-        with open(partial, "wb") as file:
-            pickle.dump(kept, file, pickle.HIGHEST_PROTOCOL)
-        os.replace(partial, args.out)
-    except OSError as error:
-        raise SystemExit(f"error: cannot write --out {args.out}: {error}") from None
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
+    save_dataset(kept, args.out)  # whole or not at all; a full disk is one error line
     print(f"from {args.dataset}: {describe(trajectories)}")
     print(f"every {args.every}-th trajectory, {args.out}: {describe(kept)}")
 
