@@ -117,7 +117,6 @@ class OldApiEnv(Env):
         self.env_id = env_id
         self.observation_space = self.env.observation_space
         self.action_space = self.env.action_space
-        self._max_episode_steps = self.env.spec.max_episode_steps
         self.next_seed = None
 
     def seed(self, seed=None):
@@ -173,7 +172,7 @@ def stand_ins(env_id: str, data: dict) -> dict:
         return None
 
     d4rl = types.ModuleType("d4rl")
-    d4rl.qlearning_dataset = lambda env=None, **kwargs: {k: v.copy() for k, v in data.items()}
+    d4rl.qlearning_dataset = lambda env=None, **kwargs: data  # read once: CORL's to change
     gym = types.ModuleType("gym")
     gym.Env, gym.make = Env, lambda name, **kwargs: OldApiEnv(env_id)
     gym.wrappers = types.SimpleNamespace(
@@ -240,6 +239,17 @@ def write_whole(path: Path, text: str) -> None:
         file.flush()
         os.fsync(file.fileno())
     os.replace(partial, path)
+
+
+def score_table(args: Args, mean: float, fingerprint: str, train_seconds: float) -> str:
+    """The run as a one-row score table. A NaN return (a diverged policy) is scored at the
+    random policy's return and marked, as eval_stats scores a diverged run of ours."""
+    diverged = not np.isfinite(mean)
+    score = envs.D4RL_REFERENCES[args.env_id.split("-")[0]][0] if diverged else mean
+    row = [args.env_id, ALGORITHM_NAME[args.algorithm], args.seed, f"{score:.4f}", int(diverged)]
+    row += [os.path.basename(args.dataset), fingerprint, f"{train_seconds:.2f}"]
+    header = "env_id,algorithm,seed,score,diverged,dataset,fingerprint,train_seconds\n"
+    return header + ",".join(map(str, row)) + "\n"
 
 
 def check_args(args: Args) -> tuple[Path, Path]:
@@ -374,10 +384,9 @@ def main(args: Args) -> None:
             f"no score written; {evals_path} keeps the evaluations so far"
         ) from None
     mean = record(returns, "final")
-    row = [args.env_id, ALGORITHM_NAME[args.algorithm], args.seed, f"{mean:.4f}"]
-    row += [os.path.basename(args.dataset), fingerprint, f"{state['cpu']:.2f}"]
-    header = "env_id,algorithm,seed,score,dataset,fingerprint,train_seconds\n"
-    write_whole(out / "score.csv", header + ",".join(map(str, row)) + "\n")
+    write_whole(out / "score.csv", score_table(args, mean, fingerprint, state["cpu"]))
+    if not np.isfinite(mean):
+        print(f"diverged: the final return is {mean}; score.csv scores it as a random policy")
     print(f"final evaluation over {args.eval_episodes} episodes: {np.round(returns, 1).tolist()}")
     print(
         f"summary eval_mean_return={mean:.4f} "

@@ -199,6 +199,16 @@ def test_corl_runs_on_our_transitions_and_leaves_a_score_row_eval_stats_pools(
         harness.main(args)
 
 
+def test_a_diverged_run_is_scored_as_a_random_policy_and_marked(tmp_path):
+    harness = load_harness()
+    args = harness.Args("iql", corl="CORL", dataset="mixed.pkl", out="run", seed=2)
+    table = tmp_path / "score.csv"
+    table.write_text(harness.score_table(args, float("nan"), "0123456789abcdef", 1.0))
+    (run,) = eval_stats.read_score_table(table, None, None)
+    assert run.diverged and run.score == pytest.approx(-20.272305)  # D4RL's random hopper
+    assert (run.algorithm, run.seed, run.fingerprint) == ("corl_iql", 2, "0123456789abcdef")
+
+
 def test_the_old_api_env_seeds_its_next_reset_as_gym_0_23_did():
     env = load_harness().OldApiEnv("Hopper-v5")
     env.seed(5)
