@@ -32,10 +32,12 @@ second): its blocks are `--cql-updates` long (default a tenth of --updates, at l
 warm-up shortened in proportion. The matmul floor: the FLOPs of one of our updates, counted by
 hand (`td3_bc_flops`, `iql_flops`, `cql_flops`), at this CPU's single-thread fp32 (and bf16)
 rate of a (256, 256) x (256, 256) torch.mm, timed in each round beside the updates.
+`--compile` adds ours with the whole update through torch.compile (inductor), a row per
+precision, compiled in the warm-up.
 
     python benchmarks/bench_offline.py [--algorithms td3_bc iql cql] [--rounds 5]
         [--updates 200] [--cql-updates 20] [--warmup-updates 50] [--threads 1] [--corl DIR]
-        [--seed 0] [--precision fp32 bf16]
+        [--seed 0] [--precision fp32 bf16] [--compile]
 """
 
 import argparse
@@ -95,9 +97,10 @@ def corl_sample(columns: list, rng: np.random.RandomState) -> list:
 # Ours: the scripts' networks, optimizers and update functions, set up as their main blocks do.
 
 
-def ours(algorithm: str, data: dict, seed: int, precision: str = "fp32"):
+def ours(algorithm: str, data: dict, seed: int, precision: str = "fp32", backend=None):
     """A function running `n` of our updates, with its own networks and sampling stream, in
-    the script's training loop's autocast (bf16 or fp32)."""
+    the script's training loop's autocast (bf16 or fp32); with a `backend` ('inductor'), the
+    whole update through torch.compile."""
     module = MODULES[algorithm]
     args = module.Args(seed=seed)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
@@ -132,21 +135,28 @@ def ours(algorithm: str, data: dict, seed: int, precision: str = "fp32"):
             optimizers["actor"], args.total_updates
         )
 
+    def update(batch: dict, step: int) -> None:
+        if algorithm == "td3_bc":
+            td3_bc.td3_bc_update(agent, target_agent, optimizers, batch, step, args)
+        elif algorithm == "iql":
+            iql.iql_update(agent, target_agent, optimizers, batch, args)
+        else:
+            cql.cql_update(agent, target_agent, optimizers, log_alpha, batch, args)
+
+    if backend:  # one graph per branch (TD3+BC's actor step or not), compiled in the warm-up
+        update = torch.compile(update, backend=backend)
+
     def run(n: int) -> None:
         nonlocal step
         for _ in range(n):
             step += 1
             batch = module.sample(data, rng, args.batch_size)
             with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16"):
-                if algorithm == "td3_bc":
-                    td3_bc.td3_bc_update(agent, target_agent, optimizers, batch, step, args)
-                elif algorithm == "iql":
-                    iql.iql_update(agent, target_agent, optimizers, batch, args)
-                else:
-                    cql.cql_update(agent, target_agent, optimizers, log_alpha, batch, args)
+                update(batch, step)
             if algorithm == "iql":
                 schedule.step()
 
+    run.agent = agent  # the networks it trains, for the tests
     return run
 
 
@@ -546,6 +556,9 @@ if __name__ == "__main__":
     parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"],
                         help="ours in each (default: fp32, and bf16 where this CPU has it "
                         "natively, as the scripts' --precision auto)")  # fmt: skip
+    parser.add_argument("--compile", action="store_true",
+                        help="also ours with the whole update through torch.compile (inductor; "
+                        "needs a C++ compiler), a row per precision")  # fmt: skip
     options = parser.parse_args()
     if options.cql_updates is None:
         options.cql_updates = max(1, options.updates // 10)
@@ -577,6 +590,10 @@ if __name__ == "__main__":
         baseline = {"td3_bc": baseline_td3_bc, "iql": baseline_iql, "cql": baseline_cql}[algorithm]
         for precision in precisions:
             runners[name, f"ours {precision}"] = ours(algorithm, data, options.seed, precision)
+            if options.compile:
+                runners[name, f"ours {precision} compiled"] = ours(
+                    algorithm, data, options.seed, precision, "inductor"
+                )
         runners[name, "baseline (CORL's way)"] = baseline(columns, options.seed)
         if options.corl:
             runners[name, "CORL"] = corl(algorithm, options.corl, columns, options.seed)

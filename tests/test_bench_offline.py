@@ -52,3 +52,24 @@ def test_flop_count_is_torchs(algorithm):
         run(2)
     expected = bench.FLOPS[algorithm]()
     assert counter.get_total_flops() == 2 * expected
+
+
+def test_compiled_update_is_the_update():
+    # --compile's update through torch.compile, traced by dynamo but run without inductor
+    # (backend "eager": no C++ compiler, seconds not minutes): IQL's update draws no random
+    # numbers, so its networks are the eager update's bit for bit. (TD3+BC's target noise comes
+    # from another stream once compiled: the same algorithm, other numbers.)
+    import torch
+
+    bench = load_benchmark()
+    data = bench.make_data(0)
+    eager, traced = bench.ours("iql", data, 0), bench.ours("iql", data, 0, "fp32", "eager")
+    torch._dynamo.utils.counters.clear()
+    eager(3)
+    traced(3)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > 0  # dynamo did trace it
+    untrained = bench.ours("iql", data, 0).agent.parameters()
+    after = list(traced.agent.parameters())
+    assert not any(torch.equal(a, b) for a, b in zip(untrained, after, strict=True))  # trained
+    for a, b in zip(eager.agent.parameters(), after, strict=True):
+        assert torch.equal(a, b)
