@@ -566,6 +566,13 @@ if __name__ == "__main__":
         parser.error(
             "--rounds, --updates and --cql-updates must be at least 1, --warmup-updates at least 0"
         )
+    if options.compile:
+        from torch._inductor import cpp_builder, exc
+
+        try:  # inductor's CPU code is C++: without a compiler every compiled row would fail
+            cpp_builder.get_cpp_compiler()
+        except exc.InvalidCxxCompiler:
+            parser.error("--compile: inductor finds no C++ compiler (g++) on this machine")
     corl_files = [f"{algorithm}.py" for algorithm in options.algorithms] + ["corl_local.py"]
     if options.corl and not all((Path(options.corl) / f).is_file() for f in corl_files):
         parser.error(f"--corl {options.corl}: needs {', '.join(corl_files)} there")

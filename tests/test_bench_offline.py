@@ -73,3 +73,20 @@ def test_compiled_update_is_the_update():
     assert not any(torch.equal(a, b) for a, b in zip(untrained, after, strict=True))  # trained
     for a, b in zip(eager.agent.parameters(), after, strict=True):
         assert torch.equal(a, b)
+
+
+def test_compile_without_a_compiler_is_one_error(monkeypatch):
+    from torch._inductor import cpp_builder, exc
+
+    def no_compiler():
+        raise exc.InvalidCxxCompiler
+
+    monkeypatch.setattr(cpp_builder, "get_cpp_compiler", no_compiler)
+    result = run_in_process(SCRIPT, "--compile", check=False)
+    assert result.returncode == 2
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .endswith("error: --compile: inductor finds no C++ compiler (g++) on this machine")
+    )
+    assert "Traceback" not in result.stderr
