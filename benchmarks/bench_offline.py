@@ -143,7 +143,7 @@ def ours(algorithm: str, data: dict, seed: int, precision: str = "fp32", backend
         else:
             cql.cql_update(agent, target_agent, optimizers, log_alpha, batch, args)
 
-    if backend:  # one graph per branch (TD3+BC's actor step or not), compiled in the warm-up
+    if backend:  # dynamo cuts it at each backward and optimizer step; compiled in the warm-up
         update = torch.compile(update, backend=backend)
 
     def run(n: int) -> None:
